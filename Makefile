@@ -1,0 +1,34 @@
+# Two commands do everything on a fresh Debian machine with Python 3.11:
+#   make run    set up, then the main job on the embedded default
+#   make test   set up, then the test suite
+# Set-up is idempotent: the venv is rebuilt only when pyproject.toml or constraints.txt change.
+
+PYTHON ?= python3.11
+VENV := .venv
+STAMP := $(VENV)/.installed
+PY := $(VENV)/bin/python
+WORKDIR ?= runs/quickstart
+
+.PHONY: setup run test lint bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt .ci/system-packages
+	./.ci/system-packages
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(PY) -m experiments.demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check so3jax experiments datagen tests
+	$(VENV)/bin/ruff format --check so3jax experiments datagen tests
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis
