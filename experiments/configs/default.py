@@ -1,0 +1,80 @@
+"""The paper's model and recipe (Mason et al. 2022, appendix tables) on the uniform cube.
+
+    python -m experiments.run --config=experiments/configs/default.py --workdir=runs/uniform_cube
+
+Paper hyper-parameters: seed 17, batch 256, seq_len 10, 1000 epochs (~249k steps on
+700 training trajectories), Adam 1e-3 for the networks and for the inertia, loss weights
+1 (L_ae) and 1, 1, 1, 0.1 (L_dyn, L_latent_R, L_latent_pi, L_energy). At the ~1 s a step
+of this 2-core CPU that is days; the paper used 8 A100s. It is the reference, not a
+CPU run: use quickstart.py here. Every other config imports this one and overrides a few
+fields; ``--config.training.num_steps=2000``-style overrides work for any field.
+"""
+
+import ml_collections
+
+from datagen.configs import default as datagen_default
+
+
+def dataset_path(generation: ml_collections.ConfigDict) -> str:
+    """Where a generated dataset lives: its defining fields in the directory name."""
+    return (
+        f"data/{generation.preset}_{generation.simulator}_n{generation.num_trajectories}"
+        f"_t{generation.num_frames}_s{generation.image_size}_seed{generation.seed}"
+    )
+
+
+def get_config() -> ml_collections.ConfigDict:
+    """Returns the default training config."""
+    config = ml_collections.ConfigDict()
+    config.seed = 17
+
+    config.dataset = ml_collections.ConfigDict()
+    # The datagen config that makes the dataset when config.dataset.path is not on disk.
+    config.dataset.generation = datagen_default.get_config()
+    config.dataset.generation.preset = "uniform_cube"
+    config.dataset.path = ""  # empty: dataset_path(generation), made when missing
+    config.dataset.test_fraction = 0.2
+    config.dataset.val_fraction = 0.1
+
+    config.model = ml_collections.ConfigDict()
+    config.model.decoder_kind = "mirror"  # the paper's shapes; "upsample" is faster on CPU
+    config.model.time_unit = "seconds"  # the paper's dt = 1e-3; "frames" measures time in frames
+    config.model.solver = "rk4"
+    config.model.initial_inertia = (1.0, 1.0, 1.0)  # J at initialisation: isotropic
+
+    config.loss_weights = ml_collections.ConfigDict()
+    config.loss_weights.ae = 1.0
+    config.loss_weights.dyn = 1.0
+    config.loss_weights.latent_rotation = 1.0
+    config.loss_weights.latent_momentum = 1.0
+    config.loss_weights.energy = 0.1
+
+    config.recipe = ml_collections.ConfigDict()
+    config.recipe.ae_warmup_steps = 0  # the paper trains every term from the start
+    config.recipe.dynamics_ramp_steps = 0
+
+    config.optimizer = ml_collections.ConfigDict()
+    config.optimizer.learning_rate_networks = 1e-3
+    config.optimizer.learning_rate_inertia = 1e-3
+    config.optimizer.lr_schedule = "constant"
+    config.optimizer.lr_warmup_steps = 0
+
+    config.training = ml_collections.ConfigDict()
+    config.training.batch_size = 256
+    config.training.seq_len = 10
+    config.training.num_epochs = 1000
+    config.training.num_steps = -1  # > 0 overrides num_epochs
+    config.training.log_every = 50
+    config.training.eval_every = 1000
+    config.training.checkpoint_every = 1000
+    config.training.keep_checkpoints = 3
+    config.training.val_windows = 1024
+
+    config.distributed = ml_collections.ConfigDict()
+    # Multi-host: every host runs the same command with these set (or with the
+    # cluster's environment variables, which jax.distributed.initialize reads).
+    config.distributed.enabled = False
+    config.distributed.coordinator_address = ""
+    config.distributed.num_processes = 0
+    config.distributed.process_id = -1
+    return config

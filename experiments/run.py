@@ -1,0 +1,58 @@
+"""Trains a model: ``python -m experiments.run --config=CONFIG --workdir=DIR``.
+
+    python -m experiments.run --config=experiments/configs/nu_cube.py --workdir=runs/nu_cube \
+        --config.training.num_steps=2000
+
+Generates the config's dataset when it is not on disk, writes the resolved config to
+``DIR/config.json``, and trains (resuming from ``DIR/checkpoints`` when present). Any
+config field can be overridden with ``--config.a.b=value``; an unknown field is an
+error before anything runs.
+
+Multi-host: run the same command on every host with ``--config.distributed.enabled=True``
+and either the cluster's environment (SLURM, Cloud TPU, ...) or
+``--config.distributed.coordinator_address=HOST:PORT --config.distributed.num_processes=N
+--config.distributed.process_id=I``; `jax.distributed.initialize` joins them and the
+batch is split over every device of every host.
+"""
+
+import pathlib
+
+import jax
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from experiments.datasets import ensure_dataset
+from so3jax import train
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Training config file.", lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints and metrics.", required=True)
+
+
+def main(argv):
+    del argv
+    config = _CONFIG.value
+    if config is None:
+        raise app.UsageError("--config is required")
+    if config.distributed.enabled:
+        kwargs = {}
+        if config.distributed.coordinator_address:
+            kwargs = dict(
+                coordinator_address=config.distributed.coordinator_address,
+                num_processes=config.distributed.num_processes,
+                process_id=config.distributed.process_id,
+            )
+        jax.distributed.initialize(**kwargs)
+    logging.info("process %d of %d; devices: %s", jax.process_index(), jax.process_count(), jax.devices())
+    workdir = pathlib.Path(_WORKDIR.value)
+    workdir.mkdir(parents=True, exist_ok=True)
+    dataset_dir = ensure_dataset(config, show_progress=jax.process_index() == 0)
+    with config.unlocked():
+        config.dataset.path = str(dataset_dir)
+    if jax.process_index() == 0:
+        (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
+    train.train_and_evaluate(config, workdir)
+    print(f"checkpoints: {workdir / 'checkpoints'}\nmetrics: {workdir / 'metrics.jsonl'} (TensorBoard: {workdir / 'tensorboard'})")
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,149 @@
+"""The encoder and decoder networks (Flax linen), after the paper's appendix tables.
+
+Encoder: image ``(H, W, 3)`` in [0, 1] -> 6 numbers ``(u, v)``; the projection to SO(3)
+(`so3jax.so3.gram_schmidt`) happens outside, in `so3jax.model`.
+
+Decoder: the 6 numbers of `so3jax.so3.s2s2_from_rotation` -> image in [0, 1]. It sees the
+rotation and nothing else: the paper's public decoder max-unpools with the pooling indices
+of the encoder applied to the ground-truth frame it is predicting (PAPER_NOTES.md,
+"information leak"). Here the unpooling is a nearest-neighbour upsampling, so a predicted
+frame is a function of its predicted rotation alone. (The leaky variant, for the table
+that measures the leak, is a separate opt-in of the evaluation issue.)
+
+Shapes at 28 x 28 (valid 3x3 convolutions): 28 -> 26 -> 24 -> pool 12 -> 10 -> 8 -> pool 4,
+flatten 32 * 4 * 4 = 512. Any ``H = W`` with ``H % 4 == 0`` works (32 -> 5 x 5, 64 -> 13 x 13);
+the "mirror" decoder inverts those shapes exactly, the "upsample" decoder starts at
+``H / 4`` and uses SAME convolutions (faster on CPU, see BUILD_NOTES.md).
+"""
+
+from collections.abc import Callable
+from typing import Literal
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+Images = Float[Array, "batch height width 3"]
+Latents = Float[Array, "batch 6"]
+
+DecoderKind = Literal["mirror", "upsample"]
+
+
+def encoder_feature_size(image_size: int) -> int:
+    """Side of the encoder's last feature map: two (conv, conv, pool) blocks of VALID convs.
+
+    Args:
+      image_size: height (= width) of the input image.
+
+    Returns:
+      Side length after the second pooling (4 for 28).
+
+    Raises:
+      ValueError: the size does not survive the encoder or the mirror decoder exactly.
+    """
+    if image_size < 20 or image_size % 4 != 0:
+        raise ValueError(f"image_size must be a multiple of 4 and at least 20, got {image_size}")
+    return ((image_size - 4) // 2 - 4) // 2
+
+
+def _batch_norm(train: bool) -> nn.BatchNorm:
+    # PyTorch's BatchNorm momentum 0.1 is Flax's 0.9 (Flax weights the old average).
+    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5)
+
+
+def _upsample_nearest_2x(x: jax.Array) -> jax.Array:
+    return jnp.repeat(jnp.repeat(x, 2, axis=-3), 2, axis=-2)
+
+
+class Encoder(nn.Module):
+    """Image -> R^6 (the paper's encoder table, with its channel typos fixed).
+
+    Attributes:
+      conv: constructor of a 3x3 convolution ``conv(features, padding)``; `flax.linen.Conv`
+        by default, or a faster formulation with the same mathematics.
+    """
+
+    conv: Callable[..., nn.Module] | None = None
+
+    @nn.compact
+    def __call__(self, images: Images, *, train: bool) -> Latents:
+        """Encodes a batch of images.
+
+        Args:
+          images: ``(B, H, W, 3)`` float images in [0, 1].
+          train: use batch statistics (and update the running ones) when True.
+
+        Returns:
+          ``(B, 6)``: the unnormalised ``(u, v)`` of each image.
+        """
+        conv = self.conv or (lambda features, padding: nn.Conv(features, (3, 3), padding=padding))
+        x = images
+        for features in (16, 32):
+            x = nn.elu(conv(features, "VALID")(x))
+            x = nn.elu(conv(features, "VALID")(x))
+            x = nn.max_pool(x, (2, 2), strides=(2, 2))
+            x = _batch_norm(train)(x)
+        x = x.reshape(x.shape[0], -1)
+        x = _batch_norm(train)(nn.elu(nn.Dense(120)(x)))
+        x = nn.elu(nn.Dense(84)(x))
+        return nn.Dense(6)(x)
+
+
+class Decoder(nn.Module):
+    """(u, v) in R^6 -> image in [0, 1], from the rotation alone.
+
+    Attributes:
+      image_size: side of the output image.
+      kind: ``"mirror"`` inverts the encoder's shapes (nearest upsampling in place of
+        max-unpooling, stride-1 transposed convolutions as full-padding convolutions);
+        ``"upsample"`` starts at ``image_size / 4`` with SAME convolutions.
+      conv: constructor of a 3x3 convolution, as in `Encoder`.
+    """
+
+    image_size: int = 28
+    kind: DecoderKind = "mirror"
+    conv: Callable[..., nn.Module] | None = None
+
+    @nn.compact
+    def __call__(self, latents: Latents, *, train: bool) -> Images:
+        """Decodes a batch of latent vectors.
+
+        Args:
+          latents: ``(B, 6)``, the first two columns of each rotation.
+          train: use batch statistics (and update the running ones) when True.
+
+        Returns:
+          ``(B, image_size, image_size, 3)`` images in [0, 1].
+        """
+        conv = self.conv or (lambda features, padding: nn.Conv(features, (3, 3), padding=padding))
+        x = nn.elu(nn.Dense(84)(latents))
+        x = nn.elu(_batch_norm(train)(nn.Dense(120)(x)))
+        if self.kind == "mirror":
+            side = encoder_feature_size(self.image_size)
+            x = nn.Dense(32 * side * side)(x).reshape(-1, side, side, 32)
+            x = _batch_norm(train)(x)
+            # A stride-1 VALID transposed 3x3 convolution is a VALID convolution of the
+            # input padded by 2: same function class, and a faster primitive on CPU.
+            full = ((2, 2), (2, 2))
+            x = nn.elu(_upsample_nearest_2x(x))
+            x = nn.elu(conv(32, full)(x))
+            x = conv(16, full)(x)
+            x = _batch_norm(train)(x)
+            x = nn.elu(_upsample_nearest_2x(x))
+            x = nn.elu(conv(16, full)(x))
+            x = conv(3, full)(x)
+        elif self.kind == "upsample":
+            side = self.image_size // 4
+            if side * 4 != self.image_size:
+                raise ValueError(f"the upsample decoder needs image_size % 4 == 0, got {self.image_size}")
+            x = nn.Dense(32 * side * side)(x).reshape(-1, side, side, 32)
+            x = _batch_norm(train)(x)
+            x = nn.elu(conv(32, "SAME")(x))
+            x = nn.elu(conv(32, "SAME")(_upsample_nearest_2x(x)))
+            x = _batch_norm(train)(x)
+            x = nn.elu(conv(16, "SAME")(_upsample_nearest_2x(x)))
+            x = conv(3, "SAME")(nn.elu(conv(16, "SAME")(x)))
+        else:
+            raise ValueError(f"decoder kind must be 'mirror' or 'upsample', got {self.kind!r}")
+        return nn.sigmoid(x)

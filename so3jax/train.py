@@ -1,0 +1,208 @@
+"""The training loop, and the one place where a ConfigDict is unpacked.
+
+`train_and_evaluate(config, workdir)` loads the dataset, splits it by trajectory,
+builds the model, the optimiser and the jitted steps from plain typed arguments, and
+trains data-parallel over every device: a 1-D mesh ``("data",)``, each batch split over
+it, parameters replicated (`jax.sharding`). The dataset's training frames live on the
+devices; windows are cut out inside jit. Re-running with the same workdir resumes from
+the newest checkpoint with the optimiser state, the inertia and the step restored; the
+batch order is a function of the step (`so3jax.windows.WindowOrder`), so the resumed run
+sees exactly the batches the uninterrupted one would.
+"""
+
+import dataclasses
+import logging
+import math
+import pathlib
+import time
+
+import jax
+import ml_collections
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+from tqdm.auto import tqdm
+
+from so3jax import data, inertia, train_step, windows
+from so3jax.checkpoints import RunCheckpoints
+from so3jax.losses import LossWeights
+from so3jax.metrics_log import MetricsLog
+from so3jax.model import ModelSpec
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss term or the gradient was NaN or infinite; names the step and the culprits."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSpec:
+    """Lengths and intervals of a training run (unpacked from ``config.training``)."""
+
+    batch_size: int
+    seq_len: int
+    total_steps: int
+    log_every: int
+    eval_every: int
+    checkpoint_every: int
+    keep_checkpoints: int
+    val_windows: int
+    seed: int
+
+
+def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.RigidBodyDataset) -> ModelSpec:
+    """The `ModelSpec` of a config on a dataset (image size and dt come from the data)."""
+    time_unit = config.model.time_unit
+    if time_unit not in ("seconds", "frames"):
+        raise ValueError(f"config.model.time_unit must be 'seconds' or 'frames', got {time_unit!r}")
+    return ModelSpec(
+        image_size=int(dataset.images.shape[2]),
+        decoder_kind=config.model.decoder_kind,
+        frame_dt=float(dataset.metadata["dt"]) if time_unit == "seconds" else 1.0,
+        solver=config.model.solver,
+        initial_inertia=tuple(float(x) for x in config.model.initial_inertia),
+    )
+
+
+def recipe_from_config(config: ml_collections.ConfigDict, total_steps: int) -> train_step.Recipe:
+    """The `Recipe` (loss weights, warm-up, learning rates) of a config."""
+    return train_step.Recipe(
+        weights=LossWeights(**{name: float(config.loss_weights[name]) for name in LossWeights._fields}),
+        ae_warmup_steps=int(config.recipe.ae_warmup_steps),
+        dynamics_ramp_steps=int(config.recipe.dynamics_ramp_steps),
+        learning_rate_networks=float(config.optimizer.learning_rate_networks),
+        learning_rate_inertia=float(config.optimizer.learning_rate_inertia),
+        lr_schedule=config.optimizer.lr_schedule,
+        lr_warmup_steps=int(config.optimizer.lr_warmup_steps),
+        total_steps=total_steps,
+    )
+
+
+def _to_global(host_array: np.ndarray, sharding: NamedSharding) -> jax.Array:
+    # One path for one process and many: each process supplies the shards it holds.
+    host_array = np.asarray(host_array)
+    return jax.make_array_from_callback(host_array.shape, sharding, lambda index: host_array[index])
+
+
+def _host(value) -> np.ndarray:
+    # Replicated values: any local shard is the whole value (also in multi-host runs).
+    return np.asarray(value.addressable_data(0)) if isinstance(value, jax.Array) else np.asarray(value)
+
+
+def _check_finite(state: train_step.TrainState) -> None:
+    first_bad = int(_host(state.first_nonfinite_step))
+    if first_bad >= 0:
+        culprits = ", ".join(train_step.nonfinite_culprits(int(_host(state.nonfinite_mask))))
+        raise NonFiniteLossError(
+            f"non-finite {culprits} at step {first_bad}; training stopped, the parameters of step {first_bad} "
+            "(before the bad update) are kept and the last checkpoint written before it is the last good one"
+        )
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> train_step.TrainState:
+    """Trains (or resumes training of) the model a config describes.
+
+    Args:
+      config: a config from ``experiments/configs``; ``config.dataset.path`` must name a
+        dataset directory on disk (``experiments.run`` generates it when missing).
+      workdir: directory for checkpoints, ``metrics.jsonl`` and TensorBoard events.
+
+    Returns:
+      The final train state.
+    """
+    workdir = pathlib.Path(workdir)
+    dataset = data.load_dataset(config.dataset.path)
+    num_trajectories, num_frames = dataset.images.shape[:2]
+    splits = windows.split_trajectories(
+        num_trajectories, test_fraction=config.dataset.test_fraction, val_fraction=config.dataset.val_fraction, seed=config.seed
+    )
+    training = config.training
+    order = windows.WindowOrder(len(splits["train"]), num_frames, training.seq_len, training.batch_size, seed=config.seed)
+    total_steps = int(training.num_steps) if training.num_steps > 0 else math.ceil(training.num_epochs * order.steps_per_epoch())
+    loop = LoopSpec(
+        batch_size=training.batch_size, seq_len=training.seq_len, total_steps=total_steps, log_every=training.log_every,
+        eval_every=training.eval_every, checkpoint_every=training.checkpoint_every,
+        keep_checkpoints=training.keep_checkpoints, val_windows=training.val_windows, seed=config.seed,
+    )  # fmt: skip
+    spec = model_spec_from_config(config, dataset)
+    recipe = recipe_from_config(config, total_steps)
+    return _train(spec, recipe, loop, dataset, splits, workdir)
+
+
+def _train(spec, recipe, loop: LoopSpec, dataset, splits, workdir: pathlib.Path) -> train_step.TrainState:
+    devices = jax.devices()
+    if loop.batch_size % len(devices):
+        raise ValueError(f"config.training.batch_size ({loop.batch_size}) must be divisible by the {len(devices)} devices")
+    mesh = jax.make_mesh((len(devices),), ("data",))
+    replicated, sharded = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    is_chief = jax.process_index() == 0
+
+    num_frames = dataset.images.shape[1]
+    train_images = _to_global(dataset.images[splits["train"]], replicated)
+    val_index = windows.all_windows(len(splits["val"]), num_frames, loop.seq_len, stride=loop.seq_len)[: loop.val_windows]
+    val_batch = min(loop.batch_size, len(val_index)) // len(devices) * len(devices)
+    val_images = _to_global(dataset.images[splits["val"]], replicated) if val_batch else None
+    order = windows.WindowOrder(len(splits["train"]), num_frames, loop.seq_len, loop.batch_size, seed=loop.seed)
+
+    optimizer = train_step.make_optimizer(recipe)
+    init_key, train_key = jax.random.split(jax.random.key(loop.seed))
+    state = jax.jit(lambda: train_step.init_train_state(spec, optimizer, key=init_key), out_shardings=replicated)()
+    checkpoints = RunCheckpoints(workdir, keep=loop.keep_checkpoints)
+    if checkpoints.latest_step() is not None:
+        state = checkpoints.restore(state)
+        logging.info("resumed from step %d in %s", int(_host(state.step)), workdir)
+    start_step = int(_host(state.step))
+
+    step_fn = jax.jit(train_step.make_train_step(spec, optimizer, recipe), donate_argnums=(0,))
+    eval_fn = jax.jit(train_step.make_eval_step(spec, recipe))
+    gather = jax.jit(windows.gather_windows, static_argnums=2, out_shardings=sharded)
+
+    true_moments = np.asarray(inertia.normalised_principal_moments(np.linalg.inv(dataset.inverse_inertia)))
+    true_speed = train_step.true_rad_per_frame(np.asarray(dataset.rotations[splits["train"][:64]]))
+    log = MetricsLog(workdir, enabled=is_chief)
+    pending, tick, last_logged = [], time.perf_counter(), start_step
+    progress = tqdm(total=loop.total_steps, initial=start_step, desc="train", unit="step", disable=not is_chief)
+    try:
+        for step in range(start_step, loop.total_steps):
+            batch = gather(train_images, _to_global(order.batch(step), sharded), loop.seq_len)
+            state, metrics = step_fn(state, batch, jax.random.fold_in(train_key, step))
+            pending.append(metrics)
+            done = step + 1
+            is_last = done == loop.total_steps
+            if done % loop.log_every == 0 or is_last:
+                _check_finite(state)
+                host = [jax.tree.map(_host, m) for m in pending]
+                elapsed = time.perf_counter() - tick
+                summary = {name: float(np.mean([m[name] for m in host])) for name in host[0] if np.ndim(host[0][name]) == 0}
+                summary["max_encoded_rad_per_frame"] = float(np.max([m["max_encoded_rad_per_frame"] for m in host]))
+                summary.update(
+                    inverse_inertia=host[-1]["inverse_inertia"], normalised_moments=host[-1]["normalised_moments"],
+                    true_normalised_moments=true_moments, true_rad_per_frame=true_speed,
+                    steps_per_second=(done - last_logged) / elapsed,
+                    images_per_second=(done - last_logged) * loop.batch_size * loop.seq_len / elapsed,
+                )  # fmt: skip
+                log.write(done, "train", summary)
+                progress.set_postfix(loss=f"{summary['total']:.4g}", ae=f"{summary['ae']:.4f}", dyn=f"{summary['dyn']:.4f}")
+                pending, tick, last_logged = [], time.perf_counter(), done
+            val_total = None
+            if val_batch and (done % loop.eval_every == 0 or is_last):
+                val_total = _validate(eval_fn, gather, state, val_images, val_index, val_batch, loop.seq_len, sharded, log, done)
+            if done % loop.checkpoint_every == 0 or is_last:
+                _check_finite(state)
+                checkpoints.save(done, state, val_total=val_total)
+            progress.update(1)
+    finally:
+        progress.close()
+        checkpoints.close()
+        log.close()
+    return state
+
+
+def _validate(eval_fn, gather, state, val_images, val_index, val_batch, seq_len, sharded, log, step) -> float:
+    """Mean validation losses over whole batches of the fixed validation windows."""
+    results = []
+    for begin in range(0, len(val_index) - val_batch + 1, val_batch):
+        batch = gather(val_images, _to_global(val_index[begin : begin + val_batch], sharded), seq_len)
+        results.append(jax.tree.map(_host, eval_fn(state, batch)))
+    summary = {name: float(np.mean([r[name] for r in results])) for name in results[0]}
+    log.write(step, "val", summary)
+    return summary["total"]

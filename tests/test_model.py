@@ -1,0 +1,97 @@
+"""so3jax.networks, so3jax.model and so3jax.losses: shapes, the latent path, hand values."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation as ScipyRotation
+
+from so3jax import dynamics, inertia, losses, model, networks, so3
+
+
+@pytest.mark.parametrize(("image_size", "kind"), [(28, "mirror"), (28, "upsample"), (32, "mirror"), (64, "upsample")])
+def test_forward_shapes_and_ranges(image_size, kind):
+    spec = model.ModelSpec(image_size=image_size, decoder_kind=kind)
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    frames = jax.random.uniform(jax.random.key(1), (2, 4, image_size, image_size, 3))
+    prediction, stats = model.predict_windows(spec, variables, frames, train=True)
+    assert prediction.encoded_rotations.shape == (2, 4, 3, 3)
+    assert prediction.reconstructions.shape == (2, 4, image_size, image_size, 3)
+    assert prediction.predictions.shape == (2, 3, image_size, image_size, 3)
+    assert prediction.predicted_momenta.shape == (2, 4, 3) and prediction.encoded_momenta.shape == (2, 3, 3)
+    assert prediction.predictions.dtype == jnp.float32
+    assert float(prediction.predictions.min()) >= 0.0 and float(prediction.predictions.max()) <= 1.0
+    rotations = np.asarray(prediction.encoded_rotations, np.float64)
+    np.testing.assert_allclose(np.swapaxes(rotations, -1, -2) @ rotations, np.broadcast_to(np.eye(3), rotations.shape), atol=2e-6)
+    assert jax.tree.structure(stats) == jax.tree.structure(variables["batch_stats"])
+
+
+def test_encoder_matches_paper_feature_size():
+    assert networks.encoder_feature_size(28) == 4  # 32 * 4 * 4 = 512 features
+    assert networks.encoder_feature_size(32) == 5 and networks.encoder_feature_size(64) == 13
+    with pytest.raises(ValueError, match="image_size"):
+        networks.encoder_feature_size(30)
+
+
+def test_decoder_depends_on_the_rotation_alone():
+    # The decoder's inputs are the 6 numbers of the rotation: two different images that
+    # encode to the same rotation must decode to the same frame (no side channel).
+    spec = model.ModelSpec()
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    rotation = jnp.asarray(ScipyRotation.random(3, random_state=0).as_matrix(), jnp.float32)
+    decoded, _ = model.decode(spec, variables, rotation, train=False)
+    again, _ = model.decode(spec, variables, rotation[::-1], train=False)
+    np.testing.assert_allclose(decoded[::-1], again, atol=1e-6)
+    assert not np.allclose(decoded[0], decoded[1], atol=1e-4)
+
+
+def test_initial_state_of_true_rotations_recovers_true_momentum(x64):
+    # The whole latent path without networks: true R_t and the true J give the true pi.
+    inverse_inertia = jnp.array([[2.4, 0.1, 0.0], [0.1, 0.71, 0.05], [0.0, 0.05, 0.6]])
+    q0 = jnp.asarray(ScipyRotation.random(random_state=2).as_quat(scalar_first=True))
+    pi0 = jnp.array([20.0, -35.0, 27.0])
+    truth = dynamics.rollout(q0, pi0, inverse_inertia, 1e-3, 9, solver="tsit5", rtol=1e-12, atol=1e-12)
+    rotations = so3.quaternion_to_rotation(truth.q)
+    start = model.initial_state(rotations[0], rotations[1], jnp.linalg.inv(inverse_inertia), 1e-3)
+    # Omega changes within a frame, so log(R0^T R1)/dt is the body rate at the interval's
+    # midpoint up to O(dt^2): within 3 % of pi0 here (a first-order estimate of pi0, as
+    # the paper's), and within 0.1 % of the midpoint momentum.
+    np.testing.assert_allclose(start.pi, pi0, rtol=0.0, atol=0.03 * 50)
+    np.testing.assert_allclose(start.q, truth.q[0] * np.sign(truth.q[0][0]), atol=1e-12)
+    for t in range(9):
+        midpoint_pi = 0.5 * (truth.pi[t] + truth.pi[t + 1])
+        estimate = model.initial_state(rotations[t], rotations[t + 1], jnp.linalg.inv(inverse_inertia), 1e-3).pi
+        np.testing.assert_allclose(estimate, midpoint_pi, atol=1e-3 * 50)
+
+
+def test_losses_equal_hand_computed_values():
+    images = jnp.zeros((1, 2, 2, 2, 3)).at[0, 1].set(0.5)
+    reconstructions = jnp.zeros_like(images)
+    assert float(losses.reconstruction_loss(images, reconstructions)) == pytest.approx(0.125)  # half the pixels off by 0.5
+    angle = 0.3
+    rotation = so3.exp(jnp.array([0.0, angle, 0.0]))
+    assert float(losses.latent_rotation_loss(rotation[None], jnp.eye(3)[None])) == pytest.approx(4 * (1 - np.cos(angle)), rel=1e-5)
+    assert float(losses.latent_momentum_loss(jnp.array([[1.0, 2.0, 2.0]]), jnp.zeros((1, 3)))) == pytest.approx(9.0)
+    momenta = jnp.array([[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]]])  # energies 0.5 and 2.0 with J^-1 = I
+    assert float(losses.energy_loss(momenta, jnp.eye(3))) == pytest.approx(np.var([0.5, 2.0]))
+    terms = {"ae": jnp.array(1.0), "dyn": jnp.array(2.0), "latent_rotation": jnp.array(3.0), "latent_momentum": jnp.array(4.0), "energy": jnp.array(10.0)}
+    assert float(model.total_loss(terms, losses.LossWeights())) == pytest.approx(1 + 2 + 3 + 4 + 1.0)
+
+
+def test_loss_terms_vanish_for_a_perfect_model():
+    # Feed the latent-space losses a prediction whose rollout equals its encodings.
+    inverse_inertia = jnp.diag(jnp.array([2.4, 0.71, 0.6]))
+    q0 = jnp.asarray(ScipyRotation.random(random_state=3).as_quat(scalar_first=True), jnp.float32)
+    states = dynamics.rollout(q0, jnp.array([0.0, 0.0, 40.0]), inverse_inertia, 1e-3, 5)  # spin about a principal axis
+    rotations = so3.quaternion_to_rotation(states.q)[None]
+    momenta = model.initial_state(rotations[0, :-1], rotations[0, 1:], jnp.linalg.inv(inverse_inertia), 1e-3).pi[None]
+    assert float(losses.latent_rotation_loss(rotations, rotations)) < 1e-10
+    np.testing.assert_allclose(momenta[0], np.broadcast_to([0.0, 0.0, 40.0], (5, 3)), atol=1e-2)
+    assert float(losses.energy_loss(momenta, inverse_inertia)) < 1e-3
+
+
+def test_inertia_parameters_start_isotropic_and_are_learnable():
+    spec = model.ModelSpec(initial_inertia=(1.0, 2.0, 3.0))
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    np.testing.assert_allclose(inertia.spd_from_params(variables["params"]["inertia"]), np.diag([1.0, 2.0, 3.0]), rtol=1e-6)
+    np.testing.assert_allclose(model.inverse_inertia_of(variables["params"]), np.diag([1.0, 1 / 2, 1 / 3]), rtol=1e-6)
