@@ -6,7 +6,15 @@ Modules:
   inertia   SPD parameterisation of inertia tensors and their physical validation
 """
 
-from so3jax import dynamics, inertia, so3
+import os
+
+# Equinox (under diffrax) checks runtime errors with host callbacks, which keep XLA from
+# caching compiled train steps on disk and cost time every step. With "nan", a failed
+# solve (e.g. an adaptive solver out of steps) returns NaN instead, which the train loop's
+# non-finite check reports with its step. Set EQX_ON_ERROR=raise to get the exception.
+os.environ.setdefault("EQX_ON_ERROR", "nan")
+
+from so3jax import dynamics, inertia, so3  # noqa: E402
 
 __version__ = "0.1.0"
 __all__ = ["dynamics", "inertia", "so3"]

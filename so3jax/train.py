@@ -132,7 +132,8 @@ def _train(spec, recipe, loop: LoopSpec, dataset, splits, workdir: pathlib.Path)
     devices = jax.devices()
     if loop.batch_size % len(devices):
         raise ValueError(f"config.training.batch_size ({loop.batch_size}) must be divisible by the {len(devices)} devices")
-    mesh = jax.make_mesh((len(devices),), ("data",))
+    # Auto axes: XLA propagates the batch sharding through the step (no explicit sharding types).
+    mesh = jax.make_mesh((len(devices),), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=devices)
     replicated, sharded = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     is_chief = jax.process_index() == 0
 

@@ -20,8 +20,9 @@ from so3jax import inertia, model, so3
 from so3jax.losses import LossWeights
 
 LOSS_TERMS = ("ae", "dyn", "latent_rotation", "latent_momentum", "energy")
-# Bit i of the non-finite mask is LOSS_TERMS[i]; the next bit is the gradient.
-GRADIENT_BIT = len(LOSS_TERMS)
+# Bit i of the non-finite mask is LOSS_TERMS[i]; then the weighted total, then the gradient.
+TOTAL_BIT = len(LOSS_TERMS)
+GRADIENT_BIT = len(LOSS_TERMS) + 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,11 +172,13 @@ def make_train_step(spec: model.ModelSpec, optimizer: optax.GradientTransformati
         )
         updates, new_opt_state = optimizer.update(grads, state.opt_state, state.params)
         new_params = optax.apply_updates(state.params, updates)
-        grad_norm = optax.global_norm(grads)
+        grad_norm = optax.tree.norm(grads)
         term_finite = jnp.stack([jnp.isfinite(terms[name]) for name in LOSS_TERMS])
-        finite = jnp.all(term_finite) & jnp.isfinite(grad_norm)
-        mask = jnp.sum(jnp.where(term_finite, 0, 2 ** jnp.arange(len(LOSS_TERMS)))) + jnp.where(
-            jnp.isfinite(grad_norm), 0, 2**GRADIENT_BIT
+        finite = jnp.all(term_finite) & jnp.isfinite(total) & jnp.isfinite(grad_norm)
+        mask = (
+            jnp.sum(jnp.where(term_finite, 0, 2 ** jnp.arange(len(LOSS_TERMS))))
+            + jnp.where(jnp.isfinite(total), 0, 2**TOTAL_BIT)
+            + jnp.where(jnp.isfinite(grad_norm), 0, 2**GRADIENT_BIT)
         )
         keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731
         first_bad = (state.first_nonfinite_step < 0) & ~finite
@@ -213,6 +216,7 @@ def make_eval_step(spec: model.ModelSpec, recipe: Recipe):
 def nonfinite_culprits(mask: int) -> list[str]:
     """Names of the loss terms (or ``"gradient"``) set in a non-finite bitmask."""
     names = [name for bit, name in enumerate(LOSS_TERMS) if mask & (1 << bit)]
+    names += ["total (weighted)"] if mask & (1 << TOTAL_BIT) else []
     return names + (["gradient"] if mask & (1 << GRADIENT_BIT) else [])
 
 

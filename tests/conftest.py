@@ -5,6 +5,7 @@ float64 reference: those take the `x64` fixture or enter `jax.enable_x64(True)`.
 """
 
 import os
+import tempfile
 
 import jax
 import pytest
@@ -16,6 +17,14 @@ settings.register_profile(
 )
 settings.register_profile("thorough", max_examples=1000, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
+
+
+# Runs of the same config in one session (resume tests, subprocesses) compile identical
+# programs; a session-wide persistent compilation cache compiles each of them once.
+_COMPILATION_CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="so3jax-xla-cache-"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+jax.config.update("jax_compilation_cache_dir", _COMPILATION_CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 @pytest.fixture

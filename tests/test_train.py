@@ -1,0 +1,136 @@
+"""so3jax.train and so3jax.train_step on the test config: learning, resume, sharding, NaN.
+
+One tiny dataset is generated per session with the datagen command line; each run here
+trains a few steps of the test config (experiments/configs/test.py) on it.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+from experiments.configs import test as test_config
+from so3jax import data, metrics_log, train, train_step, windows
+from so3jax.model import ModelSpec
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    out_dir = tmp_path_factory.mktemp("data") / "tiny_prism"
+    command = [
+        sys.executable, "-m", "datagen.generate", "--config=datagen/configs/tiny.py", f"--out_dir={out_dir}",
+        "--config.num_trajectories=10", "--config.num_frames=12",
+    ]  # fmt: skip
+    subprocess.run(command, cwd=REPO, check=True, capture_output=True)
+    return out_dir
+
+
+def make_config(dataset_dir, **training):
+    config = test_config.get_config()
+    config.dataset.path = str(dataset_dir)
+    for name, value in training.items():
+        section, field = name.split("__")
+        config[section][field] = value
+    return config
+
+
+def test_train_step_traces_once_and_loss_decreases(tiny_dataset):
+    dataset = data.load_dataset(tiny_dataset)
+    spec = ModelSpec(image_size=28, frame_dt=float(dataset.metadata["dt"]))
+    recipe = train_step.Recipe(total_steps=40, learning_rate_networks=3e-3)
+    optimizer = train_step.make_optimizer(recipe)
+    state = train_step.init_train_state(spec, optimizer, key=jax.random.key(0))
+    step = jax.jit(chex.assert_max_traces(train_step.make_train_step(spec, optimizer, recipe), n=1), donate_argnums=(0,))
+    order = windows.WindowOrder(10, 12, 4, 8, seed=0)
+    images = jax.numpy.asarray(dataset.images)
+    totals = []
+    for index in range(40):
+        batch = windows.gather_windows(images, jax.numpy.asarray(order.batch(index)), 4)
+        state, metrics = step(state, batch, jax.random.key(index))
+        totals.append((float(metrics["ae"]), float(metrics["dyn"])))
+    totals = np.asarray(totals)
+    assert int(state.step) == 40 and int(state.first_nonfinite_step) == -1
+    # Reconstruction and prediction errors both fall clearly over 40 steps.
+    assert totals[-5:, 0].mean() < 0.7 * totals[:5, 0].mean(), totals[:, 0]
+    assert totals[-5:, 1].mean() < 0.7 * totals[:5, 1].mean(), totals[:, 1]
+    assert metrics["inverse_inertia"].shape == (3, 3) and metrics["normalised_moments"].shape == (3,)
+
+
+def test_resumed_run_ends_with_the_same_parameters_as_an_uninterrupted_one(tiny_dataset, tmp_path):
+    straight = train.train_and_evaluate(make_config(tiny_dataset), tmp_path / "straight")
+    train.train_and_evaluate(make_config(tiny_dataset, training__num_steps=4), tmp_path / "resumed")
+    assert (tmp_path / "resumed" / "checkpoints" / "latest" / "4").is_dir()
+    resumed = train.train_and_evaluate(make_config(tiny_dataset), tmp_path / "resumed")
+    assert int(resumed.step) == int(straight.step) == 8
+    chex.assert_trees_all_close(jax.device_get(resumed.params), jax.device_get(straight.params), rtol=1e-6, atol=1e-7)
+    chex.assert_trees_all_close(jax.device_get(resumed.opt_state), jax.device_get(straight.opt_state), rtol=1e-6, atol=1e-7)
+    # Both runs logged the same metrics at step 8, and the best checkpoint exists.
+    last = lambda workdir: [r for r in metrics_log.read_metrics(workdir / "metrics.jsonl") if r["split"] == "train"][-1]  # noqa: E731
+    assert last(tmp_path / "resumed")["step"] == last(tmp_path / "straight")["step"] == 8
+    np.testing.assert_allclose(last(tmp_path / "resumed")["total"], last(tmp_path / "straight")["total"], rtol=1e-5)
+    assert any((tmp_path / "straight" / "checkpoints" / "best").iterdir())
+
+
+def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_path):
+    train.train_and_evaluate(make_config(tiny_dataset, training__num_steps=4), tmp_path)
+    config = make_config(tiny_dataset)
+    config.loss_weights.energy = float("inf")
+    with pytest.raises(train.NonFiniteLossError, match=r"non-finite total \(weighted\), gradient at step 4"):
+        train.train_and_evaluate(config, tmp_path)
+    # The last good checkpoint is untouched and nothing later was written.
+    assert sorted(p.name for p in (tmp_path / "checkpoints" / "latest").iterdir() if p.name.isdigit()) == ["4"]
+
+
+SHARDED_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    from experiments.configs import test as test_config
+    from so3jax import metrics_log, train
+    config = test_config.get_config()
+    config.dataset.path = sys.argv[1]
+    config.training.num_steps = 2
+    config.training.log_every = 1
+    train.train_and_evaluate(config, sys.argv[2])
+    records = [r for r in metrics_log.read_metrics(sys.argv[2] + "/metrics.jsonl") if r["split"] == "train"]
+    print(json.dumps({"devices": jax.device_count(), "records": records}))
+    """
+)
+
+
+def run_sharded(dataset_dir, workdir, device_count):
+    environment = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={device_count}", JAX_PLATFORMS="cpu")
+    result = subprocess.run(
+        [sys.executable, "-c", SHARDED_SCRIPT, str(dataset_dir), str(workdir)], cwd=REPO, env=environment, check=True, capture_output=True, text=True
+    )
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def test_four_device_data_parallel_step_equals_single_device(tiny_dataset, tmp_path):
+    single = run_sharded(tiny_dataset, tmp_path / "one", 1)
+    sharded = run_sharded(tiny_dataset, tmp_path / "four", 4)
+    assert single["devices"] == 1 and sharded["devices"] == 4
+    first_one, second_one = single["records"]
+    first_four, second_four = sharded["records"]
+    for term in train_step.LOSS_TERMS + ("total", "grad_norm"):
+        # Step 1 sees identical parameters: only the order of float32 sums differs (the
+        # energy term, ~1e11 for an untrained encoder at dt = 1e-3 s, and the gradient it
+        # dominates feel it most).
+        np.testing.assert_allclose(first_four[term], first_one[term], rtol=1e-4, err_msg=term)
+        # Step 2 follows one Adam update, which divides tiny gradients by their own tiny
+        # RMS; rounding noise in those moves some weights by up to a learning rate.
+        np.testing.assert_allclose(second_four[term], second_one[term], rtol=2e-3, err_msg=term)
+
+
+def test_batch_size_must_divide_over_devices(tiny_dataset, tmp_path, monkeypatch):
+    monkeypatch.setattr(jax, "devices", lambda: [object()] * 3)
+    with pytest.raises(ValueError, match="batch_size"):
+        train.train_and_evaluate(make_config(tiny_dataset), tmp_path)
