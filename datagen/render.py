@@ -11,9 +11,13 @@ Renderers hold an OpenGL context: use `FrameRenderer` as a context manager, or c
 ``close``.
 """
 
+import contextlib
+import multiprocessing
 import os
 import queue
+import sys
 import traceback
+from collections.abc import Callable
 
 import mujoco
 import numpy as np
@@ -37,6 +41,7 @@ class FrameRenderer:
     """
 
     def __init__(self, scene_xml: str, image_size: int):
+        self.scene_xml = scene_xml
         self.model = mujoco.MjModel.from_xml_string(scene_xml)
         self.data = mujoco.MjData(self.model)
         self.image_size = int(image_size)
@@ -185,4 +190,104 @@ def check_scene_renders(scene_xml: str, image_size: int) -> dict:
         return renderer_metadata(renderer)
 
 
-__all__ = ["MAX_IMAGE_SIZE", "MIN_IMAGE_SIZE", "FrameRenderer", "check_scene_renders", "render_worker"]
+def resolve_num_workers(num_workers: int, num_trajectories: int) -> int:
+    """Worker processes to use: ``num_workers``, or one a CPU core for 0; at most one a trajectory.
+
+    Args:
+      num_workers: the config's value (0 means one a CPU core).
+      num_trajectories: trajectories to render.
+
+    Returns:
+      A worker count >= 1.
+    """
+    return max(1, min(num_workers or os.cpu_count() or 1, num_trajectories))
+
+
+def trajectory_ranges(num_trajectories: int, num_workers: int) -> list[tuple[int, int]]:
+    """Contiguous ``(start, stop)`` trajectory ranges to hand out to workers.
+
+    Args:
+      num_trajectories: trajectories to cover.
+      num_workers: workers that will share the ranges.
+
+    Returns:
+      Ranges covering ``0 .. num_trajectories - 1`` once, in order.
+    """
+    # Several ranges a worker so the progress bar moves and the load stays balanced.
+    chunk = max(1, min(16, num_trajectories // (4 * num_workers)))
+    return [(start, min(start + chunk, num_trajectories)) for start in range(0, num_trajectories, chunk)]
+
+
+@contextlib.contextmanager
+def _main_module_hidden_from_children():
+    # Spawn and forkserver children re-import the parent's __main__ (datagen.generate,
+    # hence JAX: ~2 s a worker) unless it has neither __spec__ nor __file__; render workers
+    # need only datagen.render. Hidden only while the workers start.
+    main = sys.modules["__main__"]
+    saved = {key: main.__dict__.pop(key) for key in ("__spec__", "__file__") if key in main.__dict__}
+    main.__spec__ = None
+    try:
+        yield
+    finally:
+        del main.__spec__
+        main.__dict__.update(saved)
+
+
+def render_in_workers(
+    scene_xml: str,
+    image_size: int,
+    *,
+    rotations_path: str | os.PathLike,
+    images_path: str | os.PathLike,
+    num_workers: int,
+    on_frames: Callable[[int], object] = lambda count: None,
+) -> None:
+    """Renders a ``rotations.npy`` into an allocated ``images.npy`` with worker processes.
+
+    Args:
+      scene_xml: MJCF of the scene.
+      image_size: frame size.
+      rotations_path: ``(N, T, 3, 3)`` float64 ``.npy``.
+      images_path: ``(N, T, H, W, 3)`` uint8 ``.npy``, already allocated.
+      num_workers: render processes to start.
+      on_frames: called with the number of frames each time a range is done.
+
+    Raises:
+      RuntimeError: a worker failed or died; all workers are stopped first.
+    """
+    # forkserver preloading only datagen.render: workers start from a fresh interpreter,
+    # not a fork of this JAX-threaded process (unsafe), and without JAX.
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["datagen.render"])
+    num_trajectories = np.load(rotations_path, mmap_mode="r").shape[0]
+    tasks, progress = context.Queue(), context.Queue()
+    for task in trajectory_ranges(num_trajectories, num_workers):
+        tasks.put(task)
+    for _ in range(num_workers):
+        tasks.put(None)
+    arguments = (scene_xml, image_size, str(rotations_path), str(images_path), tasks, progress)
+    workers = [context.Process(target=render_worker, args=arguments, daemon=True) for _ in range(num_workers)]
+    with _main_module_hidden_from_children():
+        for worker in workers:
+            worker.start()
+    try:
+        finished = 0
+        while finished < len(workers):
+            try:
+                kind, value = progress.get(timeout=1.0)
+            except queue.Empty:
+                crashed = [worker.exitcode for worker in workers if worker.exitcode not in (None, 0)]
+                if crashed:
+                    raise RuntimeError(f"a render worker died with exit code {crashed[0]}") from None
+                continue
+            if kind == "frames":
+                on_frames(value)
+            elif kind == "error":
+                raise RuntimeError(f"a render worker failed:\n{value}")
+            else:
+                finished += 1
+    finally:
+        for worker in workers:
+            if worker.is_alive():
+                worker.terminate()
+            worker.join()

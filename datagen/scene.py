@@ -41,13 +41,8 @@ FACE_COLOURS: dict[str, tuple[float, float, float]] = {
     "-z": (1.0, 1.0, 0.0),  # yellow
 }
 FACE_NORMALS: dict[str, tuple[int, int, int]] = {
-    "+x": (1, 0, 0),
-    "-x": (-1, 0, 0),
-    "+y": (0, 1, 0),
-    "-y": (0, -1, 0),
-    "+z": (0, 0, 1),
-    "-z": (0, 0, -1),
-}
+    "+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1),
+}  # fmt: skip
 CAMERA_FOVY_DEGREES = 30.0
 # Headroom between the body's circumscribed sphere and the edge of the view.
 _FRAME_MARGIN = 1.08
@@ -129,7 +124,9 @@ def uniform_box_with_inertia(shape: str, inverse_inertia: np.ndarray) -> RigidBo
     """
     inverse_inertia = np.asarray(inverse_inertia, dtype=np.float64)
     if np.any(inverse_inertia != np.diag(np.diag(inverse_inertia))):
-        raise ValueError(f"a uniform box has a diagonal inertia in its edge axes, got J^-1 = {inverse_inertia.tolist()}")
+        raise ValueError(
+            f"a uniform box has a diagonal inertia in its edge axes, got J^-1 = {inverse_inertia.tolist()}"
+        )
     moments = 1.0 / np.diag(inverse_inertia)
     mass = 2.0 * float(np.sum(moments))
     squares = 1.5 / mass * (np.sum(moments) - 2.0 * moments)
@@ -179,7 +176,14 @@ def _face_pyramid_vertices(half_extents: tuple[float, float, float], normal: tup
 
 
 def camera_distance(body: RigidBody) -> float:
-    """Distance from the camera to the body's centre so every orientation fits the frame."""
+    """Distance from the camera to the body's centre so every orientation fits the frame.
+
+    Args:
+      body: the body; its circumscribed sphere must fit the view cone.
+
+    Returns:
+      The camera's distance along world +z.
+    """
     return _FRAME_MARGIN * body.circumradius / math.sin(math.radians(CAMERA_FOVY_DEGREES / 2))
 
 
@@ -216,7 +220,10 @@ def scene_xml(
         f'<mesh name="face{face}" vertex="{_face_pyramid_vertices(body.half_extents, normal)}"/>'
         for face, normal in FACE_NORMALS.items()
     ]
-    face_geoms = [f'<geom name="face{face}" type="mesh" mesh="face{face}" mass="0" material="face{face}"/>' for face in FACE_NORMALS]
+    face_geoms = [
+        f'<geom name="face{face}" type="mesh" mesh="face{face}" mass="0" material="face{face}"/>'
+        for face in FACE_NORMALS
+    ]
     inertial = ""
     if inertia is not None:
         j = np.asarray(inertia, dtype=np.float64)
@@ -261,19 +268,6 @@ def scene_xml(
   </worldbody>
 </mujoco>
 """
-
-
-def camera_metadata(body: RigidBody) -> dict:
-    """The camera, as a JSON-ready dict for a dataset's metadata."""
-    return {
-        "position": [0.0, 0.0, camera_distance(body)],
-        "looks_at": [0.0, 0.0, 0.0],
-        "fovy_degrees": CAMERA_FOVY_DEGREES,
-        "projection": "perspective",
-        "image_axes": "world +x is image right, world +y is image up, the camera looks along world -z",
-        "lighting": "directional key light along the view axis (0.65) plus headlight ambient (0.35), no specular",
-        "background": "black",
-    }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -341,7 +335,7 @@ def _build_presets() -> dict[str, Preset]:
     )
     nu_prism = _non_uniform(
         prism,
-        (InclusionPair(0.4, (0.60, 0.30, 0.12), 0.05), InclusionPair(0.3, (0.10, 0.30, -0.12), 0.05)),
+        (InclusionPair(0.5, (0.40, 0.30, -0.12), 0.05), InclusionPair(0.5, (0.20, -0.30, 0.12), 0.05)),
         inclusion_scale=prism.matrix_mass,
     )
 

@@ -13,11 +13,17 @@ frame 0 being the initial condition:
 * ``"lie_poisson"``: `so3jax.dynamics.rollout`, the Lie-Poisson equation
   ``dPi/dt = Pi x J^-1 Pi`` with quaternion kinematics, RK4.
 
-They integrate different coordinates with different RK4s, so their agreement on a
-physical inertia is a check on each (tests/test_datagen_simulate.py, BUILD_NOTES.md).
+They share no code: MuJoCo integrates ``Omega`` from its mass matrix and Coriolis
+forces, and the orientation by its own quaternion update; so3jax integrates ``Pi`` and
+``dq/dt = 1/2 Q(Omega) q``. As ``Omega = J^-1 Pi`` is linear and RK4 commutes with
+linear changes of variables, their momenta agree to rounding (~1e-14) and their
+orientations to RK4's error (~1e-7 to 1e-5 rad over 100 frames): each checks the
+other, including MuJoCo's inertia from the geoms (tests/test_datagen_simulate.py,
+BUILD_NOTES.md).
 """
 
 import dataclasses
+import functools
 import warnings
 from typing import NamedTuple
 
@@ -114,6 +120,36 @@ def initial_conditions(seed: int, count: int, momentum_norm: float) -> tuple[np.
     return quaternions, momenta
 
 
+def invariant_drift(trajectories: Trajectories, inverse_inertia: np.ndarray) -> dict[str, float]:
+    """Largest relative drift of the energy, of ``|Pi|`` and of ``R Pi`` over all frames.
+
+    Args:
+      trajectories: simulated frames.
+      inverse_inertia: ``(3, 3)`` ``J^-1``.
+
+    Returns:
+      JSON-ready dict of the three drifts, each relative to its frame-0 value.
+    """
+    pi = trajectories.angular_momentum
+    energy = 0.5 * np.einsum("nti,ij,ntj->nt", pi, inverse_inertia, pi)
+    norm = np.linalg.norm(pi, axis=-1)
+    world = np.einsum("ntij,ntj->nti", trajectories.rotations, pi)
+    return {
+        "max_relative_energy_drift": float(np.max(np.abs(energy / energy[:, :1] - 1))),
+        "max_relative_casimir_drift": float(np.max(np.abs(norm / norm[:, :1] - 1))),
+        "max_relative_world_momentum_drift": float(np.max(np.linalg.norm(world - world[:, :1], axis=-1) / norm[:, :1])),
+    }
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps",))
+def _batched_rollout(q0, pi0, inverse_inertia, step, *, num_steps):
+    # Module level so that repeated calls with the same shapes reuse one compilation.
+    def one_trajectory(q, pi):
+        return dynamics.rollout(q, pi, inverse_inertia, step, num_steps)
+
+    return jax.vmap(one_trajectory)(q0, pi0)
+
+
 @dataclasses.dataclass(frozen=True)
 class LiePoissonSimulator:
     """The so3jax Lie-Poisson rollout, vmapped over trajectories, in float64.
@@ -145,7 +181,9 @@ class LiePoissonSimulator:
                 raise ValueError(f"{error}. Set allow_nonphysical_inertia=True to integrate it anyway") from error
             warnings.warn(f"integrating anyway: {error}", inertia.NonPhysicalInertiaWarning, stacklevel=2)
 
-    def simulate(self, q0: np.ndarray, pi0: np.ndarray, *, dt: float, num_frames: int, substeps: int = 1) -> Trajectories:
+    def simulate(
+        self, q0: np.ndarray, pi0: np.ndarray, *, dt: float, num_frames: int, substeps: int = 1
+    ) -> Trajectories:
         """Integrates every trajectory; see the module docstring.
 
         Args:
@@ -160,12 +198,13 @@ class LiePoissonSimulator:
         """
         self.validate()
         with jax.enable_x64(True):
-            inverse_inertia = jnp.asarray(self.inverse_inertia, dtype=jnp.float64)
-
-            def one_trajectory(q, pi):
-                return dynamics.rollout(q, pi, inverse_inertia, dt / substeps, (num_frames - 1) * substeps)
-
-            states = jax.jit(jax.vmap(one_trajectory))(jnp.asarray(q0, jnp.float64), jnp.asarray(pi0, jnp.float64))
+            states = _batched_rollout(
+                jnp.asarray(q0, jnp.float64),
+                jnp.asarray(pi0, jnp.float64),
+                jnp.asarray(self.inverse_inertia, jnp.float64),
+                dt / substeps,
+                num_steps=(num_frames - 1) * substeps,
+            )
             q = np.asarray(states.q)[:, ::substeps]
             pi = np.asarray(states.pi)[:, ::substeps]
         return Trajectories(rotations_from_quaternions(q), pi)
@@ -188,6 +227,12 @@ class MujocoSimulator:
     def model(self, timestep: float) -> mujoco.MjModel:
         """Compiles the scene with the given timestep.
 
+        Args:
+          timestep: MuJoCo's physics step.
+
+        Returns:
+          The compiled model.
+
         Raises:
           ValueError: MuJoCo refuses the model (e.g. a non-physical inertia).
         """
@@ -195,8 +240,21 @@ class MujocoSimulator:
         model.opt.timestep = timestep
         return model
 
-    def simulate(self, q0: np.ndarray, pi0: np.ndarray, *, dt: float, num_frames: int, substeps: int = 1) -> Trajectories:
-        """Integrates every trajectory; see the module docstring and `LiePoissonSimulator`."""
+    def simulate(
+        self, q0: np.ndarray, pi0: np.ndarray, *, dt: float, num_frames: int, substeps: int = 1
+    ) -> Trajectories:
+        """Integrates every trajectory; see the module docstring.
+
+        Args:
+          q0: ``(N, 4)`` initial quaternions.
+          pi0: ``(N, 3)`` initial body momenta.
+          dt: time between frames.
+          num_frames: frames per trajectory ``T``, the initial one included.
+          substeps: MuJoCo RK4 steps a frame interval.
+
+        Returns:
+          `Trajectories` with ``T`` frames each; ``Pi = J Omega`` with MuJoCo's ``J``.
+        """
         model = self.model(dt / substeps)
         body_inertia = mujoco_body_inertia(model)
         omega0 = np.linalg.solve(body_inertia, pi0.T).T
@@ -219,8 +277,9 @@ class MujocoSimulator:
         # FULLPHYSICS is (time, qpos[7], qvel[6], ...); keep every substeps-th step.
         states = states[:, substeps - 1 :: substeps]
         q = np.concatenate([q0[:, None], states[:, :, 4:8]], axis=1)
-        omega = np.concatenate([omega0[:, None], states[:, :, 11:14]], axis=1)
-        return Trajectories(rotations_from_quaternions(q), omega @ body_inertia.T)
+        # Frame 0 is the initial condition itself, not J (J^-1 Pi0) with its rounding.
+        pi = np.concatenate([pi0[:, None], states[:, :, 11:14] @ body_inertia.T], axis=1)
+        return Trajectories(rotations_from_quaternions(q), pi)
 
 
 def mujoco_body_inertia(model: mujoco.MjModel, body: int = 1) -> np.ndarray:

@@ -13,7 +13,16 @@ from datagen import generate
 from so3jax import data
 
 # Generation fields that define the data; num_workers, for one, does not.
-DEFINING_FIELDS = ("preset", "simulator", "num_trajectories", "num_frames", "dt", "angular_momentum_norm", "seed", "image_size")
+DEFINING_FIELDS = (
+    "preset",
+    "simulator",
+    "num_trajectories",
+    "num_frames",
+    "dt",
+    "angular_momentum_norm",
+    "seed",
+    "image_size",
+)
 
 
 def resolve_dataset_path(config: ml_collections.ConfigDict) -> pathlib.Path:

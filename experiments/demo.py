@@ -26,7 +26,9 @@ BODIES = {
     # A box-like body (principal moments 1 : 1.3 : 1.8) whose principal axes are turned
     # away from the body axes, so J^-1 is full.
     "non-diagonal (physical)": np.asarray(
-        so3.exp(jnp.array([0.3, -0.5, 0.2])) @ jnp.diag(1.0 / jnp.array([1.0, 1.3, 1.8])) @ so3.exp(jnp.array([0.3, -0.5, 0.2])).T
+        so3.exp(jnp.array([0.3, -0.5, 0.2]))
+        @ jnp.diag(1.0 / jnp.array([1.0, 1.3, 1.8]))
+        @ so3.exp(jnp.array([0.3, -0.5, 0.2])).T
     ),
 }
 
@@ -49,7 +51,11 @@ def invariant_drifts(inverse_inertia: np.ndarray, dtype, solver: str, seed: int,
         "energy": relative_drift(dynamics.energy(states.pi, jnp.asarray(inverse_inertia, dtype))),
         "|Pi|": relative_drift(dynamics.casimir(states.pi)),
         "R Pi": float(np.max(np.linalg.norm(world - world[0], axis=-1)) / np.linalg.norm(world[0])),
-        "rotation (deg)": float(np.degrees(so3.rotation_angle(so3.quaternion_to_rotation(states.q[0]).T @ so3.quaternion_to_rotation(states.q[-1])))),
+        "rotation (deg)": float(
+            np.degrees(
+                so3.rotation_angle(so3.quaternion_to_rotation(states.q[0]).T @ so3.quaternion_to_rotation(states.q[-1]))
+            )
+        ),
     }
 
 
@@ -62,7 +68,9 @@ def main(argv):
         for solver in ("rk4", "tsit5"):
             for dtype, enable_x64 in (("float32", False), ("float64", True)):
                 with jax.enable_x64(enable_x64):
-                    drifts = invariant_drifts(inverse_inertia, jnp.dtype(dtype), solver, _SEED.value, _DT.value, _NUM_STEPS.value)
+                    drifts = invariant_drifts(
+                        inverse_inertia, jnp.dtype(dtype), solver, _SEED.value, _DT.value, _NUM_STEPS.value
+                    )
                 print(
                     f"{name:26s} {solver:7s} {dtype:8s} {drifts['energy']:10.2e} {drifts['|Pi|']:10.2e} "
                     f"{drifts['R Pi']:10.2e} {drifts['rotation (deg)']:7.1f}d"

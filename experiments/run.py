@@ -51,7 +51,9 @@ def main(argv):
     if jax.process_index() == 0:
         (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
     train.train_and_evaluate(config, workdir)
-    print(f"checkpoints: {workdir / 'checkpoints'}\nmetrics: {workdir / 'metrics.jsonl'} (TensorBoard: {workdir / 'tensorboard'})")
+    print(
+        f"checkpoints: {workdir / 'checkpoints'}\nmetrics: {workdir / 'metrics.jsonl'} (TensorBoard: {workdir / 'tensorboard'})"
+    )
 
 
 if __name__ == "__main__":

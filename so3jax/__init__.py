@@ -4,6 +4,9 @@ Modules:
   so3       rotations, the S2xS2 map, quaternions, exp/log, angular velocity
   dynamics  the Lie-Poisson (Euler) equations and their diffrax rollout
   inertia   SPD parameterisation of inertia tensors and their physical validation
+  data      dataset format and checked loader (load_dataset)
+  model     encoder -> SO(3) -> Lie-Poisson rollout -> decoder, as pure functions
+  train     the training loop (the one place a ConfigDict is read)
 """
 
 import os
@@ -14,7 +17,7 @@ import os
 # non-finite check reports with its step. Set EQX_ON_ERROR=raise to get the exception.
 os.environ.setdefault("EQX_ON_ERROR", "nan")
 
-from so3jax import dynamics, inertia, so3  # noqa: E402
+from so3jax import data, dynamics, inertia, so3  # noqa: E402
 
 __version__ = "0.1.0"
-__all__ = ["dynamics", "inertia", "so3"]
+__all__ = ["data", "dynamics", "inertia", "so3"]

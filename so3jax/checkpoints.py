@@ -23,10 +23,14 @@ class RunCheckpoints:
 
     def __init__(self, workdir: str | pathlib.Path, keep: int = 3):
         root = pathlib.Path(workdir).absolute() / "checkpoints"
-        self.latest = ocp.CheckpointManager(root / "latest", options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))
+        self.latest = ocp.CheckpointManager(
+            root / "latest", options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+        )
         self.best = ocp.CheckpointManager(
             root / "best",
-            options=ocp.CheckpointManagerOptions(max_to_keep=1, best_fn=lambda metrics: metrics["val_total"], best_mode="min", create=True),
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=1, best_fn=lambda metrics: metrics["val_total"], best_mode="min", create=True
+            ),
         )
 
     def latest_step(self) -> int | None:

@@ -30,7 +30,9 @@ class LossWeights(NamedTuple):
     energy: float = 0.1
 
 
-def reconstruction_loss(images: Float[Array, "*b h w c"], reconstructions: Float[Array, "*b h w c"]) -> Float[Array, ""]:
+def reconstruction_loss(
+    images: Float[Array, "*b h w c"], reconstructions: Float[Array, "*b h w c"]
+) -> Float[Array, ""]:
     """``L_ae = 1/(NT) sum_k sum_t || I_t^k - (D o E)(I_t^k) ||^2`` (as a per-pixel MSE).
 
     Args:

@@ -100,7 +100,11 @@ def init_variables(spec: ModelSpec, *, key: jax.Array) -> Variables:
     decoder_variables = decoder.init(decoder_key, jnp.zeros((2, 6), jnp.float32), train=False)
     inertia_params = inertia.params_from_spd(jnp.diag(jnp.asarray(spec.initial_inertia, jnp.float32)))
     return {
-        "params": {"encoder": encoder_variables["params"], "decoder": decoder_variables["params"], "inertia": inertia_params},
+        "params": {
+            "encoder": encoder_variables["params"],
+            "decoder": decoder_variables["params"],
+            "inertia": inertia_params,
+        },
         "batch_stats": {"encoder": encoder_variables["batch_stats"], "decoder": decoder_variables["batch_stats"]},
     }
 
@@ -192,7 +196,9 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
     omegas = so3.angular_velocity(encoded[:, :-1], encoded[:, 1:], spec.frame_dt)
     encoded_momenta = omegas @ inertia_tensor.T
     start = initial_state(encoded[:, 0], encoded[:, 1], inertia_tensor, spec.frame_dt)
-    rollout = jax.vmap(lambda q, pi: dynamics.rollout(q, pi, inverse_inertia, spec.frame_dt, tau - 1, solver=spec.solver))
+    rollout = jax.vmap(
+        lambda q, pi: dynamics.rollout(q, pi, inverse_inertia, spec.frame_dt, tau - 1, solver=spec.solver)
+    )
     states = rollout(start.q, start.pi)
     predicted = so3.quaternion_to_rotation(states.q)
     # One decoder call for reconstructions and predictions: one set of batch statistics.
@@ -225,9 +231,13 @@ def loss_terms(windows: Windows, prediction: WindowPrediction) -> dict[str, jax.
     return {
         "ae": reconstruction_loss(windows, prediction.reconstructions),
         "dyn": dynamics_loss(windows[:, 1:], prediction.predictions),
-        "latent_rotation": latent_rotation_loss(prediction.encoded_rotations[:, 1:], prediction.predicted_rotations[:, 1:]),
+        "latent_rotation": latent_rotation_loss(
+            prediction.encoded_rotations[:, 1:], prediction.predicted_rotations[:, 1:]
+        ),
         # Encoded momenta exist for t = 0 .. tau-2; t = 0 is the rollout's own start.
-        "latent_momentum": latent_momentum_loss(prediction.encoded_momenta[:, 1:], prediction.predicted_momenta[:, 1:-1]),
+        "latent_momentum": latent_momentum_loss(
+            prediction.encoded_momenta[:, 1:], prediction.predicted_momenta[:, 1:-1]
+        ),
         "energy": energy_loss(prediction.encoded_momenta, prediction.inverse_inertia),
     }
 

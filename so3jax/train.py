@@ -113,11 +113,18 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     dataset = data.load_dataset(config.dataset.path)
     num_trajectories, num_frames = dataset.images.shape[:2]
     splits = windows.split_trajectories(
-        num_trajectories, test_fraction=config.dataset.test_fraction, val_fraction=config.dataset.val_fraction, seed=config.seed
+        num_trajectories,
+        test_fraction=config.dataset.test_fraction,
+        val_fraction=config.dataset.val_fraction,
+        seed=config.seed,
     )
     training = config.training
-    order = windows.WindowOrder(len(splits["train"]), num_frames, training.seq_len, training.batch_size, seed=config.seed)
-    total_steps = int(training.num_steps) if training.num_steps > 0 else math.ceil(training.num_epochs * order.steps_per_epoch())
+    order = windows.WindowOrder(
+        len(splits["train"]), num_frames, training.seq_len, training.batch_size, seed=config.seed
+    )
+    total_steps = (
+        int(training.num_steps) if training.num_steps > 0 else math.ceil(training.num_epochs * order.steps_per_epoch())
+    )
     loop = LoopSpec(
         batch_size=training.batch_size, seq_len=training.seq_len, total_steps=total_steps, log_every=training.log_every,
         eval_every=training.eval_every, checkpoint_every=training.checkpoint_every,
@@ -131,7 +138,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
 def _train(spec, recipe, loop: LoopSpec, dataset, splits, workdir: pathlib.Path) -> train_step.TrainState:
     devices = jax.devices()
     if loop.batch_size % len(devices):
-        raise ValueError(f"config.training.batch_size ({loop.batch_size}) must be divisible by the {len(devices)} devices")
+        raise ValueError(
+            f"config.training.batch_size ({loop.batch_size}) must be divisible by the {len(devices)} devices"
+        )
     # Auto axes: XLA propagates the batch sharding through the step (no explicit sharding types).
     mesh = jax.make_mesh((len(devices),), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=devices)
     replicated, sharded = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
@@ -139,7 +148,9 @@ def _train(spec, recipe, loop: LoopSpec, dataset, splits, workdir: pathlib.Path)
 
     num_frames = dataset.images.shape[1]
     train_images = _to_global(dataset.images[splits["train"]], replicated)
-    val_index = windows.all_windows(len(splits["val"]), num_frames, loop.seq_len, stride=loop.seq_len)[: loop.val_windows]
+    val_index = windows.all_windows(len(splits["val"]), num_frames, loop.seq_len, stride=loop.seq_len)[
+        : loop.val_windows
+    ]
     val_batch = min(loop.batch_size, len(val_index)) // len(devices) * len(devices)
     val_images = _to_global(dataset.images[splits["val"]], replicated) if val_batch else None
     order = windows.WindowOrder(len(splits["train"]), num_frames, loop.seq_len, loop.batch_size, seed=loop.seed)
@@ -173,7 +184,9 @@ def _train(spec, recipe, loop: LoopSpec, dataset, splits, workdir: pathlib.Path)
                 _check_finite(state)
                 host = [jax.tree.map(_host, m) for m in pending]
                 elapsed = time.perf_counter() - tick
-                summary = {name: float(np.mean([m[name] for m in host])) for name in host[0] if np.ndim(host[0][name]) == 0}
+                summary = {
+                    name: float(np.mean([m[name] for m in host])) for name in host[0] if np.ndim(host[0][name]) == 0
+                }
                 summary["max_encoded_rad_per_frame"] = float(np.max([m["max_encoded_rad_per_frame"] for m in host]))
                 summary.update(
                     inverse_inertia=host[-1]["inverse_inertia"], normalised_moments=host[-1]["normalised_moments"],
@@ -182,11 +195,15 @@ def _train(spec, recipe, loop: LoopSpec, dataset, splits, workdir: pathlib.Path)
                     images_per_second=(done - last_logged) * loop.batch_size * loop.seq_len / elapsed,
                 )  # fmt: skip
                 log.write(done, "train", summary)
-                progress.set_postfix(loss=f"{summary['total']:.4g}", ae=f"{summary['ae']:.4f}", dyn=f"{summary['dyn']:.4f}")
+                progress.set_postfix(
+                    loss=f"{summary['total']:.4g}", ae=f"{summary['ae']:.4f}", dyn=f"{summary['dyn']:.4f}"
+                )
                 pending, tick, last_logged = [], time.perf_counter(), done
             val_total = None
             if val_batch and (done % loop.eval_every == 0 or is_last):
-                val_total = _validate(eval_fn, gather, state, val_images, val_index, val_batch, loop.seq_len, sharded, log, done)
+                val_total = _validate(
+                    eval_fn, gather, state, val_images, val_index, val_batch, loop.seq_len, sharded, log, done
+                )
             if done % loop.checkpoint_every == 0 or is_last:
                 _check_finite(state)
                 checkpoints.save(done, state, val_total=val_total)

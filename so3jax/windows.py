@@ -19,7 +19,9 @@ import numpy as np
 from jaxtyping import Array, Float, Int, UInt8
 
 
-def split_trajectories(num_trajectories: int, *, test_fraction: float, val_fraction: float, seed: int) -> dict[str, np.ndarray]:
+def split_trajectories(
+    num_trajectories: int, *, test_fraction: float, val_fraction: float, seed: int
+) -> dict[str, np.ndarray]:
     """Seeded split of trajectory indices into train, val and test.
 
     Args:
@@ -35,12 +37,16 @@ def split_trajectories(num_trajectories: int, *, test_fraction: float, val_fract
       ValueError: fractions outside [0, 1) or leaving no training trajectory.
     """
     if not (0 <= test_fraction < 1 and 0 <= val_fraction < 1 and test_fraction + val_fraction < 1):
-        raise ValueError(f"test_fraction ({test_fraction}) and val_fraction ({val_fraction}) must be in [0, 1) with sum < 1")
+        raise ValueError(
+            f"test_fraction ({test_fraction}) and val_fraction ({val_fraction}) must be in [0, 1) with sum < 1"
+        )
     order = np.random.default_rng(seed).permutation(num_trajectories)
     num_test = int(round(test_fraction * num_trajectories))
     num_val = int(round(val_fraction * num_trajectories))
     if num_trajectories - num_test - num_val < 1:
-        raise ValueError(f"{num_trajectories} trajectories leave none for training with test {test_fraction}, val {val_fraction}")
+        raise ValueError(
+            f"{num_trajectories} trajectories leave none for training with test {test_fraction}, val {val_fraction}"
+        )
     return {
         "test": np.sort(order[:num_test]),
         "val": np.sort(order[num_test : num_test + num_val]),
@@ -111,7 +117,9 @@ def all_windows(num_trajectories: int, num_frames: int, seq_len: int, stride: in
     return grid.reshape(-1, 2).astype(np.int32)
 
 
-def gather_windows(images: UInt8[Array, "n t h w 3"], index: Int[Array, "b 2"], seq_len: int) -> Float[Array, "b tau h w 3"]:
+def gather_windows(
+    images: UInt8[Array, "n t h w 3"], index: Int[Array, "b 2"], seq_len: int
+) -> Float[Array, "b tau h w 3"]:
     """Cuts windows out of device-resident trajectories and scales them to [0, 1].
 
     Args:

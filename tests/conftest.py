@@ -11,6 +11,8 @@ import jax
 import pytest
 from hypothesis import HealthCheck, settings
 
+import datagen  # noqa: F401  (sets MUJOCO_GL / LP_NUM_THREADS before anything imports mujoco)
+
 # CI draws fewer examples; a developer can ask for more with HYPOTHESIS_PROFILE=thorough.
 settings.register_profile(
     "default", max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True

@@ -70,7 +70,9 @@ def test_rk4_conserves_invariants_and_matches_float64_reference(x64, seed):
 def test_adaptive_solvers_match_float64_reference(x64, solver):
     q0, pi0 = initial_state(5)
     inverse_inertia = np.array([[2.0, 0.3, -0.1], [0.3, 1.1, 0.2], [-0.1, 0.2, 0.7]])
-    states = dynamics.rollout(jnp.asarray(q0), jnp.asarray(pi0), jnp.asarray(inverse_inertia), DT, 50, solver=solver, rtol=1e-10, atol=1e-10)
+    states = dynamics.rollout(
+        jnp.asarray(q0), jnp.asarray(pi0), jnp.asarray(inverse_inertia), DT, 50, solver=solver, rtol=1e-10, atol=1e-10
+    )
     reference_rotations, reference_pi = reference_solution(q0, pi0, inverse_inertia, DT * np.arange(51))
     np.testing.assert_allclose(so3.quaternion_to_rotation(states.q), reference_rotations, atol=1e-8)
     np.testing.assert_allclose(states.pi, reference_pi, atol=1e-7)
@@ -84,7 +86,9 @@ def test_rk4_is_fourth_order(x64):
     _, reference_pi = reference_solution(q0, pi0, PRISM_INVERSE_INERTIA, np.array([0.0, horizon]))
     errors = []
     for num_steps in (10, 20, 40):
-        states = dynamics.rollout(jnp.asarray(q0), jnp.asarray(pi0), jnp.asarray(PRISM_INVERSE_INERTIA), horizon / num_steps, num_steps)
+        states = dynamics.rollout(
+            jnp.asarray(q0), jnp.asarray(pi0), jnp.asarray(PRISM_INVERSE_INERTIA), horizon / num_steps, num_steps
+        )
         errors.append(np.linalg.norm(np.asarray(states.pi[-1]) - reference_pi[-1]))
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
     assert np.all((ratios > 13) & (ratios < 19)), ratios
@@ -94,9 +98,13 @@ def test_uniform_cube_keeps_pi_constant_and_spins_about_it(x64):
     q0, pi0 = initial_state(3)
     inverse_inertia = 3.0 * jnp.eye(3)
     # Closed form: R(t) = R0 exp(t J^-1 pi0), 0.15 rad a frame here.
-    expected = ScipyRotation.from_quat(q0, scalar_first=True).as_matrix() @ so3.exp(DT * NUM_STEPS * 3.0 * jnp.asarray(pi0))
+    expected = ScipyRotation.from_quat(q0, scalar_first=True).as_matrix() @ so3.exp(
+        DT * NUM_STEPS * 3.0 * jnp.asarray(pi0)
+    )
     for solver, tolerance in [("rk4", 1e-5), ("tsit5", 1e-9)]:
-        states = dynamics.rollout(jnp.asarray(q0), jnp.asarray(pi0), inverse_inertia, DT, NUM_STEPS, solver=solver, rtol=1e-12, atol=1e-12)
+        states = dynamics.rollout(
+            jnp.asarray(q0), jnp.asarray(pi0), inverse_inertia, DT, NUM_STEPS, solver=solver, rtol=1e-12, atol=1e-12
+        )
         np.testing.assert_allclose(states.pi, np.broadcast_to(pi0, (NUM_STEPS + 1, 3)), atol=1e-12)
         np.testing.assert_allclose(so3.quaternion_to_rotation(states.q[-1]), expected, atol=tolerance)
 
@@ -113,7 +121,16 @@ def test_angular_velocity_from_a_simulated_pair_reproduces_the_simulation(x64):
     omega0 = so3.angular_velocity(rotations[0], rotations[1], DT)
     pi_estimate = jnp.linalg.solve(inverse_inertia, omega0)
     np.testing.assert_allclose(pi_estimate, pi0, rtol=1e-10)
-    predicted = dynamics.rollout(so3.rotation_to_quaternion(rotations[0]), pi_estimate, inverse_inertia, DT, 20, solver="tsit5", rtol=1e-12, atol=1e-12)
+    predicted = dynamics.rollout(
+        so3.rotation_to_quaternion(rotations[0]),
+        pi_estimate,
+        inverse_inertia,
+        DT,
+        20,
+        solver="tsit5",
+        rtol=1e-12,
+        atol=1e-12,
+    )
     np.testing.assert_allclose(so3.quaternion_to_rotation(predicted.q), rotations, atol=1e-9)
     # Halving the estimate, as the paper's public estimator does, misses frame 20 by ~1.5 rad.
     halved = dynamics.rollout(so3.rotation_to_quaternion(rotations[0]), pi_estimate / 2, inverse_inertia, DT, 20)

@@ -16,7 +16,11 @@ from so3jax import inertia
 
 # The paper's appendix tensors, given as J^-1 (PAPER_NOTES.md).
 PAPER_NU_CUBE_INVERSE = np.array(
-    [[4.52677669, -2.61906366, -0.43651061], [-2.61906366, 1.34388683, -0.77601886], [-0.43651061, -0.77601886, -0.12933648]]
+    [
+        [4.52677669, -2.61906366, -0.43651061],
+        [-2.61906366, 1.34388683, -0.77601886],
+        [-0.43651061, -0.77601886, -0.12933648],
+    ]
 )
 PAPER_NU_PRISM_INVERSE = np.array(
     [[2.36999579, 0.12136536, 0.39443742], [0.12136536, 0.67762326, 0.2022756], [0.39443742, 0.2022756, 0.6573957]]
@@ -36,7 +40,9 @@ def test_spd_from_params_is_symmetric_positive_definite_and_invertible(params):
         matrix = np.asarray(inertia.spd_from_params(jnp.asarray(params)))
         np.testing.assert_array_equal(matrix, matrix.T)
         assert np.linalg.eigvalsh(matrix)[0] > 0
-        np.testing.assert_allclose(inertia.params_from_spd(jnp.asarray(matrix)), params, atol=1e-7 * max(1.0, np.abs(params).max() ** 2))
+        np.testing.assert_allclose(
+            inertia.params_from_spd(jnp.asarray(matrix)), params, atol=1e-7 * max(1.0, np.abs(params).max() ** 2)
+        )
 
 
 @given(arrays(np.float64, (5, 3), elements=st.floats(-1.0, 1.0)), arrays(np.float64, 5, elements=st.floats(0.1, 3.0)))
@@ -113,4 +119,6 @@ def test_normalised_principal_moments_are_scale_and_frame_free():
     rotation = ScipyRotation.random(random_state=1).as_matrix()
     expected = np.linalg.eigvalsh(matrix) / np.trace(matrix)
     for transformed in [matrix, 17.0 * matrix, rotation @ matrix @ rotation.T]:
-        np.testing.assert_allclose(inertia.normalised_principal_moments(jnp.asarray(transformed, jnp.float32)), expected, rtol=1e-5)
+        np.testing.assert_allclose(
+            inertia.normalised_principal_moments(jnp.asarray(transformed, jnp.float32)), expected, rtol=1e-5
+        )

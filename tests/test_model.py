@@ -22,7 +22,9 @@ def test_forward_shapes_and_ranges(image_size, kind):
     assert prediction.predictions.dtype == jnp.float32
     assert float(prediction.predictions.min()) >= 0.0 and float(prediction.predictions.max()) <= 1.0
     rotations = np.asarray(prediction.encoded_rotations, np.float64)
-    np.testing.assert_allclose(np.swapaxes(rotations, -1, -2) @ rotations, np.broadcast_to(np.eye(3), rotations.shape), atol=2e-6)
+    np.testing.assert_allclose(
+        np.swapaxes(rotations, -1, -2) @ rotations, np.broadcast_to(np.eye(3), rotations.shape), atol=2e-6
+    )
     assert jax.tree.structure(stats) == jax.tree.structure(variables["batch_stats"])
 
 
@@ -67,14 +69,24 @@ def test_initial_state_of_true_rotations_recovers_true_momentum(x64):
 def test_losses_equal_hand_computed_values():
     images = jnp.zeros((1, 2, 2, 2, 3)).at[0, 1].set(0.5)
     reconstructions = jnp.zeros_like(images)
-    assert float(losses.reconstruction_loss(images, reconstructions)) == pytest.approx(0.125)  # half the pixels off by 0.5
+    assert float(losses.reconstruction_loss(images, reconstructions)) == pytest.approx(
+        0.125
+    )  # half the pixels off by 0.5
     angle = 0.3
     rotation = so3.exp(jnp.array([0.0, angle, 0.0]))
-    assert float(losses.latent_rotation_loss(rotation[None], jnp.eye(3)[None])) == pytest.approx(4 * (1 - np.cos(angle)), rel=1e-5)
+    assert float(losses.latent_rotation_loss(rotation[None], jnp.eye(3)[None])) == pytest.approx(
+        4 * (1 - np.cos(angle)), rel=1e-5
+    )
     assert float(losses.latent_momentum_loss(jnp.array([[1.0, 2.0, 2.0]]), jnp.zeros((1, 3)))) == pytest.approx(9.0)
     momenta = jnp.array([[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]]])  # energies 0.5 and 2.0 with J^-1 = I
     assert float(losses.energy_loss(momenta, jnp.eye(3))) == pytest.approx(np.var([0.5, 2.0]))
-    terms = {"ae": jnp.array(1.0), "dyn": jnp.array(2.0), "latent_rotation": jnp.array(3.0), "latent_momentum": jnp.array(4.0), "energy": jnp.array(10.0)}
+    terms = {
+        "ae": jnp.array(1.0),
+        "dyn": jnp.array(2.0),
+        "latent_rotation": jnp.array(3.0),
+        "latent_momentum": jnp.array(4.0),
+        "energy": jnp.array(10.0),
+    }
     assert float(model.total_loss(terms, losses.LossWeights())) == pytest.approx(1 + 2 + 3 + 4 + 1.0)
 
 
@@ -93,5 +105,7 @@ def test_loss_terms_vanish_for_a_perfect_model():
 def test_inertia_parameters_start_isotropic_and_are_learnable():
     spec = model.ModelSpec(initial_inertia=(1.0, 2.0, 3.0))
     variables = model.init_variables(spec, key=jax.random.key(0))
-    np.testing.assert_allclose(inertia.spd_from_params(variables["params"]["inertia"]), np.diag([1.0, 2.0, 3.0]), rtol=1e-6)
+    np.testing.assert_allclose(
+        inertia.spd_from_params(variables["params"]["inertia"]), np.diag([1.0, 2.0, 3.0]), rtol=1e-6
+    )
     np.testing.assert_allclose(model.inverse_inertia_of(variables["params"]), np.diag([1.0, 1 / 2, 1 / 3]), rtol=1e-6)

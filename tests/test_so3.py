@@ -16,7 +16,11 @@ from scipy.spatial.transform import Rotation as ScipyRotation
 from so3jax import so3
 
 finite = st.floats(-1.0, 1.0, allow_nan=False, width=64)
-unit_axis = st.tuples(finite, finite, finite).filter(lambda a: np.linalg.norm(a) > 1e-3).map(lambda a: np.array(a) / np.linalg.norm(a))
+unit_axis = (
+    st.tuples(finite, finite, finite)
+    .filter(lambda a: np.linalg.norm(a) > 1e-3)
+    .map(lambda a: np.array(a) / np.linalg.norm(a))
+)
 awkward_angle = st.one_of(
     st.floats(0.0, 1e-4),
     st.floats(1e-4, 0.1),
@@ -72,9 +76,13 @@ def test_quaternion_to_rotation_matches_scipy(omega):
     reference = scipy_rotation(omega)
     quaternion = reference.as_quat(scalar_first=True)
     with jax.enable_x64(True):
-        np.testing.assert_allclose(so3.quaternion_to_rotation(jnp.asarray(quaternion)), reference.as_matrix(), atol=1e-14)
+        np.testing.assert_allclose(
+            so3.quaternion_to_rotation(jnp.asarray(quaternion)), reference.as_matrix(), atol=1e-14
+        )
         # Any non-zero scale and either sign give the same rotation.
-        np.testing.assert_allclose(so3.quaternion_to_rotation(jnp.asarray(-3.0 * quaternion)), reference.as_matrix(), atol=1e-14)
+        np.testing.assert_allclose(
+            so3.quaternion_to_rotation(jnp.asarray(-3.0 * quaternion)), reference.as_matrix(), atol=1e-14
+        )
 
 
 @given(rotation_vector)
@@ -121,7 +129,9 @@ def test_gram_schmidt_matches_qr_and_tolerates_nearly_parallel_inputs(u, directi
     u = np.asarray(u)
     direction = np.asarray(direction) - np.dot(direction, u) / np.dot(u, u) * u
     if np.linalg.norm(direction) < 1e-6:
-        direction = np.cross(u, [1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 * np.linalg.norm(u) else np.cross(u, [0.0, 1.0, 0.0])
+        direction = (
+            np.cross(u, [1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 * np.linalg.norm(u) else np.cross(u, [0.0, 1.0, 0.0])
+        )
     v = 2.5 * (u / np.linalg.norm(u) + separation * direction / np.linalg.norm(direction))
     matrix = np.asarray(so3.gram_schmidt(jnp.asarray(u, jnp.float32), jnp.asarray(v, jnp.float32)), np.float64)
     assert_is_rotation(matrix, atol=2e-6)
@@ -178,7 +188,9 @@ def test_angular_velocity_of_identical_frames_is_zero_with_finite_gradient():
 @pytest.mark.parametrize("angle", [0.0, 1e-6, 1e-3, 0.5, 2.5])
 def test_log_and_angular_velocity_gradients_match_finite_differences(x64, angle):
     axis = jnp.array([0.2, 0.7, -0.4]) / jnp.linalg.norm(jnp.array([0.2, 0.7, -0.4]))
-    check_grads(lambda w: so3.log(so3.exp(w)), (axis * angle + jnp.array([1e-9, 0.0, 0.0]),), order=2, modes=("fwd", "rev"))
+    check_grads(
+        lambda w: so3.log(so3.exp(w)), (axis * angle + jnp.array([1e-9, 0.0, 0.0]),), order=2, modes=("fwd", "rev")
+    )
     rotation_0 = so3.exp(jnp.array([0.4, -1.1, 2.0]))
     check_grads(
         lambda u, v: so3.angular_velocity(rotation_0, so3.gram_schmidt(u, v), 1e-3),
@@ -207,5 +219,7 @@ def test_hat_vee_and_latent_distance_closed_forms():
     angle = 0.7
     rotation_a = so3.exp(jnp.array([0.0, 0.0, 1.3]))
     rotation_b = rotation_a @ so3.exp(jnp.array([angle, 0.0, 0.0]))
-    np.testing.assert_allclose(so3.geodesic_distance_squared_frobenius(rotation_a, rotation_b), 4 * (1 - np.cos(angle)), rtol=1e-5)
+    np.testing.assert_allclose(
+        so3.geodesic_distance_squared_frobenius(rotation_a, rotation_b), 4 * (1 - np.cos(angle)), rtol=1e-5
+    )
     np.testing.assert_allclose(so3.rotation_angle(rotation_b.T @ rotation_a), angle, rtol=1e-5)

@@ -48,7 +48,9 @@ def test_train_step_traces_once_and_loss_decreases(tiny_dataset):
     recipe = train_step.Recipe(total_steps=40, learning_rate_networks=3e-3)
     optimizer = train_step.make_optimizer(recipe)
     state = train_step.init_train_state(spec, optimizer, key=jax.random.key(0))
-    step = jax.jit(chex.assert_max_traces(train_step.make_train_step(spec, optimizer, recipe), n=1), donate_argnums=(0,))
+    step = jax.jit(
+        chex.assert_max_traces(train_step.make_train_step(spec, optimizer, recipe), n=1), donate_argnums=(0,)
+    )
     order = windows.WindowOrder(10, 12, 4, 8, seed=0)
     images = jax.numpy.asarray(dataset.images)
     totals = []
@@ -71,7 +73,9 @@ def test_resumed_run_ends_with_the_same_parameters_as_an_uninterrupted_one(tiny_
     resumed = train.train_and_evaluate(make_config(tiny_dataset), tmp_path / "resumed")
     assert int(resumed.step) == int(straight.step) == 8
     chex.assert_trees_all_close(jax.device_get(resumed.params), jax.device_get(straight.params), rtol=1e-6, atol=1e-7)
-    chex.assert_trees_all_close(jax.device_get(resumed.opt_state), jax.device_get(straight.opt_state), rtol=1e-6, atol=1e-7)
+    chex.assert_trees_all_close(
+        jax.device_get(resumed.opt_state), jax.device_get(straight.opt_state), rtol=1e-6, atol=1e-7
+    )
     # Both runs logged the same metrics at step 8, and the best checkpoint exists.
     last = lambda workdir: [r for r in metrics_log.read_metrics(workdir / "metrics.jsonl") if r["split"] == "train"][-1]  # noqa: E731
     assert last(tmp_path / "resumed")["step"] == last(tmp_path / "straight")["step"] == 8
@@ -107,9 +111,16 @@ SHARDED_SCRIPT = textwrap.dedent(
 
 
 def run_sharded(dataset_dir, workdir, device_count):
-    environment = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={device_count}", JAX_PLATFORMS="cpu")
+    environment = dict(
+        os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={device_count}", JAX_PLATFORMS="cpu"
+    )
     result = subprocess.run(
-        [sys.executable, "-c", SHARDED_SCRIPT, str(dataset_dir), str(workdir)], cwd=REPO, env=environment, check=True, capture_output=True, text=True
+        [sys.executable, "-c", SHARDED_SCRIPT, str(dataset_dir), str(workdir)],
+        cwd=REPO,
+        env=environment,
+        check=True,
+        capture_output=True,
+        text=True,
     )
     return json.loads(result.stdout.strip().splitlines()[-1])
 

@@ -1,0 +1,166 @@
+"""End to end: the command line, determinism across workers, validation and atomic writes."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagen import generate, render, scene, simulate
+from datagen.configs import tiny
+from so3jax import data
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+ARRAY_FILES = (data.IMAGES_FILE, data.ROTATIONS_FILE, data.ANGULAR_MOMENTUM_FILE)
+
+
+def _request(out_dir, **overrides) -> generate.GenerationRequest:
+    config = tiny.get_config()
+    config.num_trajectories = 5
+    config.num_frames = 6
+    request = generate.request_from_config(config, out_dir=out_dir)
+    return dataclasses.replace(request, **overrides)
+
+
+def _leftovers(directory: Path) -> list[str]:
+    return sorted(path.name for path in directory.iterdir() if ".partial-" in path.name or ".replaced-" in path.name)
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("generated")
+    return {
+        workers: generate.generate_dataset(
+            _request(root / f"workers{workers}", num_workers=workers), show_progress=False
+        )
+        for workers in (1, 2)
+    }
+
+
+def test_output_bytes_do_not_depend_on_the_worker_count(datasets):
+    for name in ARRAY_FILES:
+        assert (datasets[1] / name).read_bytes() == (datasets[2] / name).read_bytes(), name
+    metadata = [json.loads((datasets[w] / data.METADATA_FILE).read_text()) for w in (1, 2)]
+    assert metadata[0]["provenance"]["num_workers"] == 1 and metadata[1]["provenance"]["num_workers"] == 2
+    for entry in metadata:
+        del entry["provenance"]  # the command line, time and worker count, by design
+    assert metadata[0] == metadata[1]
+
+
+def test_the_dataset_round_trips_and_frames_show_the_stored_rotations(datasets):
+    dataset = data.load_dataset(datasets[2])
+    preset = scene.get_preset("uniform_prism")
+    q0, pi0 = simulate.initial_conditions(0, 5, 50.0)
+    expected = simulate.make_simulator("mujoco", preset).simulate(q0, pi0, dt=1e-3, num_frames=6)
+    np.testing.assert_array_equal(dataset.rotations, expected.rotations)
+    np.testing.assert_array_equal(dataset.angular_momentum, expected.angular_momentum)
+    assert dataset.images.shape == (5, 6, 28, 28, 3)
+    with render.FrameRenderer(scene.scene_xml(preset.body), 28) as renderer:
+        for n, t in [(0, 0), (2, 5), (4, 3)]:
+            np.testing.assert_array_equal(dataset.images[n, t], renderer.render(dataset.rotations[n, t]))
+    assert not np.array_equal(dataset.images[0, 0], dataset.images[0, 5]), "the prism turns within 5 frames"
+
+
+def test_metadata_records_what_made_the_dataset(datasets):
+    dataset = data.load_dataset(datasets[1])
+    metadata = dataset.metadata
+    preset = scene.get_preset("uniform_prism")
+    np.testing.assert_allclose(metadata["inverse_inertia"], preset.inverse_inertia, rtol=0)
+    np.testing.assert_allclose(np.asarray(metadata["inertia"]) @ preset.inverse_inertia, np.eye(3), atol=1e-12)
+    assert metadata["preset"] == "uniform_prism" and metadata["simulator"] == "mujoco"
+    assert (metadata["num_trajectories"], metadata["num_frames"], metadata["image_size"]) == (5, 6, 28)
+    assert metadata["seed"] == 0 and metadata["dt"] == 1e-3 and metadata["angular_momentum_norm"] == 50.0
+    assert metadata["renderer"]["mujoco_gl"] and metadata["camera"]["fovy_degrees"] == scene.CAMERA_FOVY_DEGREES
+    recomputed = simulate.invariant_drift(
+        simulate.Trajectories(dataset.rotations, dataset.angular_momentum), dataset.inverse_inertia
+    )
+    assert metadata["invariant_drift"] == recomputed
+    assert 0 < recomputed["max_relative_energy_drift"] < 1e-7
+
+
+def test_the_command_line_takes_overrides_and_refuses_bad_input(tmp_path):
+    command = [sys.executable, "-m", "datagen.generate", "--config=datagen/configs/tiny.py"]
+    good = tmp_path / "cli"
+    overrides = ["--config.num_trajectories=3", "--config.image_size=32", "--config.preset=nu_cube"]
+    result = subprocess.run([*command, f"--out_dir={good}", *overrides], cwd=REPOSITORY, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    dataset = data.load_dataset(good)
+    assert dataset.images.shape == (3, 8, 32, 32, 3) and dataset.metadata["preset"] == "nu_cube"
+    assert "--config.image_size=32" in dataset.metadata["provenance"]["command"]
+    bad = tmp_path / "bad"
+    result = subprocess.run(
+        [*command, f"--out_dir={bad}", "--config.num_trajectories=0", "--config.image_size=8"],
+        cwd=REPOSITORY,
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode != 0
+    assert "num_trajectories must be an int >= 1" in result.stderr and "image_size must be" in result.stderr
+    assert not bad.exists() and _leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize(
+    ("overrides", "problem"),
+    [
+        ({"preset": "sphere"}, "unknown preset 'sphere'"),
+        ({"simulator": "bullet"}, "unknown simulator 'bullet'"),
+        ({"num_trajectories": 0}, "num_trajectories must be an int >= 1"),
+        ({"num_frames": 1}, "num_frames must be an int >= 2"),
+        ({"dt": -1e-3}, "dt must be a positive finite number"),
+        ({"image_size": 8}, "image_size must be an int in \\[16, 1024\\]"),
+        ({"preset": "paper_nu_cube", "simulator": "lie_poisson"}, "not positive definite"),
+        ({"preset": "paper_nu_prism", "simulator": "mujoco"}, "MuJoCo's compiler refuses"),
+    ],
+)
+def test_bad_requests_fail_before_any_work(tmp_path, overrides, problem):
+    out_dir = tmp_path / "dataset"
+    with pytest.raises(ValueError, match=problem):
+        generate.generate_dataset(_request(out_dir, **overrides), show_progress=False)
+    assert not out_dir.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_an_out_dir_that_is_not_a_dataset_is_left_alone(tmp_path):
+    out_dir = tmp_path / "notes"
+    out_dir.mkdir()
+    (out_dir / "thesis.tex").write_text("precious")
+    with pytest.raises(ValueError, match="is not empty and is not a dataset"):
+        generate.generate_dataset(_request(out_dir), show_progress=False)
+    assert [path.name for path in out_dir.iterdir()] == ["thesis.tex"]
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ValueError, match="exists and is not a directory"):
+        generate.generate_dataset(_request(tmp_path / "file"), show_progress=False)
+
+
+def test_an_existing_dataset_is_replaced_only_when_asked(tmp_path):
+    out_dir = tmp_path / "dataset"
+    generate.generate_dataset(_request(out_dir, num_trajectories=2), show_progress=False)
+    with pytest.raises(ValueError, match="already holds a dataset; pass --overwrite"):
+        generate.generate_dataset(_request(out_dir, num_trajectories=3), show_progress=False)
+    assert data.load_dataset(out_dir).metadata["num_trajectories"] == 2
+    generate.generate_dataset(_request(out_dir, num_trajectories=3, overwrite=True), show_progress=False)
+    assert data.load_dataset(out_dir).metadata["num_trajectories"] == 3
+    assert _leftovers(tmp_path) == []
+
+
+def test_an_interrupted_run_leaves_no_dataset(tmp_path, monkeypatch):
+    def fail_midway(self, rotations, *, out=None):
+        raise KeyboardInterrupt  # what Ctrl-C raises while frames are being rendered
+
+    monkeypatch.setattr(render.FrameRenderer, "render_many", fail_midway)
+    out_dir = tmp_path / "dataset"
+    with pytest.raises(KeyboardInterrupt):
+        generate.generate_dataset(_request(out_dir, num_workers=1), show_progress=False)
+    assert not out_dir.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_a_failing_worker_is_reported_and_cleaned_up(tmp_path):
+    out_dir = tmp_path / "dataset"
+    request = _request(out_dir, num_workers=2)
+    plan = generate.plan_generation(request)
+    broken = dataclasses.replace(plan, scene_xml=plan.scene_xml.replace('name="camera"', 'name="elsewhere"'))
+    with pytest.raises(RuntimeError, match="render worker failed"):
+        generate.write_planned_dataset(broken, show_progress=False)
+    assert not out_dir.exists() and _leftovers(tmp_path) == []
