@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 PY := $(VENV)/bin/python
 WORKDIR ?= runs/quickstart
 
-.PHONY: setup run test lint bench clean
+.PHONY: setup run demo test lint bench clean
 
 setup: $(STAMP)
 
@@ -20,8 +20,16 @@ $(STAMP): pyproject.toml constraints.txt .ci/system-packages
 	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
+# The quickstart: generate a small uniform-prism dataset, train ~10 minutes, report.
 run: $(STAMP)
+	$(PY) -m experiments.run --config=experiments/configs/quickstart.py --workdir=$(WORKDIR)
+
+demo: $(STAMP)
 	$(PY) -m experiments.demo
+
+bench: $(STAMP)
+	$(PY) -m datagen.benchmark
+	$(PY) -m experiments.benchmark_train_step
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -27,6 +27,8 @@ _BATCH_SIZES = flags.DEFINE_list("batch_sizes", ["256", "32"], "batch sizes to t
 _SEQ_LEN = flags.DEFINE_integer("seq_len", 10, "window length")
 _DECODER_KIND = flags.DEFINE_enum("decoder_kind", "mirror", ["mirror", "upsample"], "decoder variant")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "timed steps per batch size")
+_CONV_IMPL = flags.DEFINE_enum("conv_impl", "xla", ["xla", "matmul_vjp"], "so3jax.layers convolution implementation")
+_POOL_IMPL = flags.DEFINE_enum("pool_impl", "xla", ["xla", "mask_vjp"], "so3jax.layers max-pool implementation")
 
 
 def matmul_gflops(size: int = 1024, repeats: int = 10) -> float:
@@ -42,9 +44,8 @@ def matmul_gflops(size: int = 1024, repeats: int = 10) -> float:
     return 2 * size**3 / statistics.median(times) / 1e9
 
 
-def time_train_step(batch_size: int, seq_len: int, decoder_kind: str, repeats: int) -> dict:
+def time_train_step(batch_size: int, seq_len: int, spec: model.ModelSpec, repeats: int) -> dict:
     """Compiles and times one train step configuration."""
-    spec = model.ModelSpec(decoder_kind=decoder_kind)
     recipe = train_step.Recipe()
     optimizer = train_step.make_optimizer(recipe)
     state = train_step.init_train_state(spec, optimizer, key=jax.random.key(0))
@@ -76,11 +77,15 @@ def time_train_step(batch_size: int, seq_len: int, decoder_kind: str, repeats: i
 def main(argv):
     del argv
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} x{jax.device_count()}; "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; decoder {_DECODER_KIND.value}")  # fmt: skip
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; decoder {_DECODER_KIND.value}, "
+          f"conv {_CONV_IMPL.value}, pool {_POOL_IMPL.value}")  # fmt: skip
     print(f"float32 matmul 1024^3: {matmul_gflops():.1f} GFLOP/s")
-    print(f"{'batch':>6s} {'compile s':>10s} {'step s':>8s} {'images/s':>9s} {'GFLOP/step':>11s} {'GFLOP/s':>8s}  min-max s")
+    print(
+        f"{'batch':>6s} {'compile s':>10s} {'step s':>8s} {'images/s':>9s} {'GFLOP/step':>11s} {'GFLOP/s':>8s}  min-max s"
+    )
     for batch_size in (int(b) for b in _BATCH_SIZES.value):
-        r = time_train_step(batch_size, _SEQ_LEN.value, _DECODER_KIND.value, _REPEATS.value)
+        spec = model.ModelSpec(decoder_kind=_DECODER_KIND.value, conv_impl=_CONV_IMPL.value, pool_impl=_POOL_IMPL.value)
+        r = time_train_step(batch_size, _SEQ_LEN.value, spec, _REPEATS.value)
         print(
             f"{r['batch']:6d} {r['compile_s']:10.1f} {r['step_s']:8.3f} {r['images_per_s']:9.1f} "
             f"{r['gflop_per_step']:11.2f} {r['achieved_gflops']:8.1f}  {np.round(r['spread'], 3).tolist()}"

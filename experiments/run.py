@@ -15,14 +15,22 @@ and either the cluster's environment (SLURM, Cloud TPU, ...) or
 batch is split over every device of every host.
 """
 
+import json
+import os
 import pathlib
 
-import jax
-from absl import app, flags, logging
-from ml_collections import config_flags
+# XLA reads its flags once, when jax is first imported. YNN fusion of dots made the CPU
+# train step 1.22-1.25x faster (BUILD_NOTES.md, "Model and training: speed"); it is a
+# CPU-backend flag and an experimental one, so SO3JAX_NO_YNN=1 leaves it out.
+if not os.environ.get("SO3JAX_NO_YNN") and "ynn_fusion_type" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type=dot").strip()
 
-from experiments.datasets import ensure_dataset
-from so3jax import train
+import jax  # noqa: E402
+from absl import app, flags, logging  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
+
+from experiments.datasets import ensure_dataset  # noqa: E402
+from so3jax import train  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config file.", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints and metrics.", required=True)
@@ -30,9 +38,15 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints and m
 
 def main(argv):
     del argv
+    # Orbax narrates every save at INFO; keep the terminal for the progress bar.
+    logging.set_verbosity(logging.WARNING)
     config = _CONFIG.value
     if config is None:
         raise app.UsageError("--config is required")
+    try:
+        train.validate_config(config)
+    except ValueError as error:  # bad input: the message is the whole story
+        raise app.UsageError(str(error)) from None
     if config.distributed.enabled:
         kwargs = {}
         if config.distributed.coordinator_address:
@@ -42,7 +56,7 @@ def main(argv):
                 process_id=config.distributed.process_id,
             )
         jax.distributed.initialize(**kwargs)
-    logging.info("process %d of %d; devices: %s", jax.process_index(), jax.process_count(), jax.devices())
+    print(f"process {jax.process_index()} of {jax.process_count()}; devices: {jax.devices()}")
     workdir = pathlib.Path(_WORKDIR.value)
     workdir.mkdir(parents=True, exist_ok=True)
     dataset_dir = ensure_dataset(config, show_progress=jax.process_index() == 0)
@@ -51,6 +65,13 @@ def main(argv):
     if jax.process_index() == 0:
         (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
     train.train_and_evaluate(config, workdir)
+    report_path = workdir / "autoencoder_report.json"
+    if jax.process_index() == 0 and report_path.exists():
+        for split, figures in json.loads(report_path.read_text()).items():
+            print(
+                f"{split}: reconstruction MSE {figures['reconstruction_mse']:.5f} +- {figures['reconstruction_mse_std']:.5f} "
+                f"(mean training image: {figures['mean_image_mse']:.5f}) over {figures['num_frames']} frames"
+            )
     print(
         f"checkpoints: {workdir / 'checkpoints'}\nmetrics: {workdir / 'metrics.jsonl'} (TensorBoard: {workdir / 'tensorboard'})"
     )

@@ -47,6 +47,8 @@ class ModelSpec:
         paper, or ``1.0`` when time is measured in frames).
       solver: ``so3jax.dynamics.rollout`` solver.
       initial_inertia: ``J`` at initialisation (isotropic by default).
+      conv_impl: `so3jax.layers` convolution implementation (same mathematics).
+      pool_impl: `so3jax.layers` max-pool implementation (same mathematics).
     """
 
     image_size: int = 28
@@ -54,6 +56,8 @@ class ModelSpec:
     frame_dt: float = 1e-3
     solver: str = "rk4"
     initial_inertia: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    conv_impl: str = "xla"
+    pool_impl: str = "xla"
 
 
 class WindowPrediction(NamedTuple):
@@ -80,7 +84,8 @@ class WindowPrediction(NamedTuple):
 
 def networks(spec: ModelSpec) -> tuple[Encoder, Decoder]:
     """The encoder and decoder modules of a model spec."""
-    return Encoder(), Decoder(image_size=spec.image_size, kind=spec.decoder_kind)
+    encoder = Encoder(conv_impl=spec.conv_impl, pool_impl=spec.pool_impl)
+    return encoder, Decoder(image_size=spec.image_size, kind=spec.decoder_kind, conv_impl=spec.conv_impl)
 
 
 def init_variables(spec: ModelSpec, *, key: jax.Array) -> Variables:

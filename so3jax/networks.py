@@ -16,13 +16,14 @@ the "mirror" decoder inverts those shapes exactly, the "upsample" decoder starts
 ``H / 4`` and uses SAME convolutions (faster on CPU, see BUILD_NOTES.md).
 """
 
-from collections.abc import Callable
 from typing import Literal
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
+
+from so3jax.layers import Conv3x3, ConvImpl, MaxPool2x2, PoolImpl
 
 Images = Float[Array, "batch height width 3"]
 Latents = Float[Array, "batch 6"]
@@ -60,11 +61,13 @@ class Encoder(nn.Module):
     """Image -> R^6 (the paper's encoder table, with its channel typos fixed).
 
     Attributes:
-      conv: constructor of a 3x3 convolution ``conv(features, padding)``; `flax.linen.Conv`
-        by default, or a faster formulation with the same mathematics.
+      conv_impl: how the 3x3 convolutions are computed (`so3jax.layers`: same
+        mathematics, ``"matmul_vjp"`` has faster CPU gradients).
+      pool_impl: how the 2x2 max-pools are computed.
     """
 
-    conv: Callable[..., nn.Module] | None = None
+    conv_impl: ConvImpl = "xla"
+    pool_impl: PoolImpl = "xla"
 
     @nn.compact
     def __call__(self, images: Images, *, train: bool) -> Latents:
@@ -77,12 +80,11 @@ class Encoder(nn.Module):
         Returns:
           ``(B, 6)``: the unnormalised ``(u, v)`` of each image.
         """
-        conv = self.conv or (lambda features, padding: nn.Conv(features, (3, 3), padding=padding))
         x = images
         for features in (16, 32):
-            x = nn.elu(conv(features, "VALID")(x))
-            x = nn.elu(conv(features, "VALID")(x))
-            x = nn.max_pool(x, (2, 2), strides=(2, 2))
+            x = nn.elu(Conv3x3(features, "VALID", impl=self.conv_impl)(x))
+            x = nn.elu(Conv3x3(features, "VALID", impl=self.conv_impl)(x))
+            x = MaxPool2x2(impl=self.pool_impl)(x)
             x = _batch_norm(train)(x)
         x = x.reshape(x.shape[0], -1)
         x = _batch_norm(train)(nn.elu(nn.Dense(120)(x)))
@@ -98,12 +100,12 @@ class Decoder(nn.Module):
       kind: ``"mirror"`` inverts the encoder's shapes (nearest upsampling in place of
         max-unpooling, stride-1 transposed convolutions as full-padding convolutions);
         ``"upsample"`` starts at ``image_size / 4`` with SAME convolutions.
-      conv: constructor of a 3x3 convolution, as in `Encoder`.
+      conv_impl: how the 3x3 convolutions are computed, as in `Encoder`.
     """
 
     image_size: int = 28
     kind: DecoderKind = "mirror"
-    conv: Callable[..., nn.Module] | None = None
+    conv_impl: ConvImpl = "xla"
 
     @nn.compact
     def __call__(self, latents: Latents, *, train: bool) -> Images:
@@ -116,7 +118,10 @@ class Decoder(nn.Module):
         Returns:
           ``(B, image_size, image_size, 3)`` images in [0, 1].
         """
-        conv = self.conv or (lambda features, padding: nn.Conv(features, (3, 3), padding=padding))
+
+        def conv(features, padding):
+            return Conv3x3(features, padding, impl=self.conv_impl)
+
         x = nn.elu(nn.Dense(84)(latents))
         x = nn.elu(_batch_norm(train)(nn.Dense(120)(x)))
         if self.kind == "mirror":
@@ -124,8 +129,8 @@ class Decoder(nn.Module):
             x = nn.Dense(32 * side * side)(x).reshape(-1, side, side, 32)
             x = _batch_norm(train)(x)
             # A stride-1 VALID transposed 3x3 convolution is a VALID convolution of the
-            # input padded by 2: same function class, and a faster primitive on CPU.
-            full = ((2, 2), (2, 2))
+            # input padded by 2 ("FULL"): same function class, faster gradients on CPU.
+            full = "FULL"
             x = nn.elu(_upsample_nearest_2x(x))
             x = nn.elu(conv(32, full)(x))
             x = conv(16, full)(x)

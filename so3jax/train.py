@@ -11,6 +11,7 @@ sees exactly the batches the uninterrupted one would.
 """
 
 import dataclasses
+import json
 import logging
 import math
 import pathlib
@@ -23,7 +24,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm.auto import tqdm
 
-from so3jax import data, inertia, train_step, windows
+from so3jax import data, evaluate, inertia, train_step, windows
 from so3jax.checkpoints import RunCheckpoints
 from so3jax.losses import LossWeights
 from so3jax.metrics_log import MetricsLog
@@ -49,12 +50,79 @@ class LoopSpec:
     seed: int
 
 
+_CHOICES = {
+    "model.decoder_kind": ("mirror", "upsample"),
+    "model.time_unit": ("seconds", "frames"),
+    "model.solver": ("rk4", "tsit5", "dopri5"),
+    "model.conv_impl": ("auto", "xla", "matmul_vjp"),
+    "model.pool_impl": ("auto", "xla", "mask_vjp"),
+    "optimizer.lr_schedule": ("constant", "cosine"),
+}
+_POSITIVE = (
+    "training.batch_size", "training.log_every", "training.eval_every", "training.checkpoint_every",
+    "training.keep_checkpoints", "optimizer.learning_rate_networks", "optimizer.learning_rate_inertia",
+)  # fmt: skip
+_NON_NEGATIVE = (
+    "training.val_windows",
+    "recipe.ae_warmup_steps",
+    "recipe.dynamics_ramp_steps",
+    "optimizer.lr_warmup_steps",
+)
+
+
+def validate_config(config: ml_collections.ConfigDict) -> None:
+    """Checks every training field for a valid value, before any work starts.
+
+    Raises:
+      ValueError: naming the first bad field, its value and what it should be.
+    """
+
+    def get(path):
+        section, field = path.split(".")
+        return config[section][field]
+
+    for path, choices in _CHOICES.items():
+        if get(path) not in choices:
+            raise ValueError(f"config.{path} must be one of {choices}, got {get(path)!r}")
+    for path in _POSITIVE:
+        if not get(path) > 0:
+            raise ValueError(f"config.{path} must be positive, got {get(path)!r}")
+    for path in _NON_NEGATIVE:
+        if not get(path) >= 0:
+            raise ValueError(f"config.{path} must be non-negative, got {get(path)!r}")
+    if config.training.seq_len < 3:
+        raise ValueError(
+            f"config.training.seq_len must be at least 3 (2 frames condition, 1 is predicted), got {config.training.seq_len}"
+        )
+    if config.training.num_steps <= 0 and not config.training.num_epochs > 0:
+        raise ValueError("config.training.num_steps or config.training.num_epochs must be positive")
+    for name in LossWeights._fields:
+        weight = config.loss_weights[name]
+        if not (np.isfinite(weight) and weight >= 0):
+            raise ValueError(f"config.loss_weights.{name} must be finite and non-negative, got {weight!r}")
+    initial = np.asarray(config.model.initial_inertia, dtype=float)
+    if initial.shape != (3,) or not np.all(initial > 0):
+        raise ValueError(
+            f"config.model.initial_inertia must be 3 positive principal moments, got {config.model.initial_inertia!r}"
+        )
+    fractions = (config.dataset.test_fraction, config.dataset.val_fraction)
+    if not (0 <= fractions[0] < 1 and 0 <= fractions[1] < 1 and sum(fractions) < 1):
+        raise ValueError(
+            f"config.dataset.test_fraction and val_fraction must be in [0, 1) with sum < 1, got {fractions}"
+        )
+
+
 def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.RigidBodyDataset) -> ModelSpec:
     """The `ModelSpec` of a config on a dataset (image size and dt come from the data)."""
     time_unit = config.model.time_unit
     if time_unit not in ("seconds", "frames"):
         raise ValueError(f"config.model.time_unit must be 'seconds' or 'frames', got {time_unit!r}")
+    on_cpu = jax.default_backend() == "cpu"
+    conv_impl = config.model.conv_impl if config.model.conv_impl != "auto" else ("matmul_vjp" if on_cpu else "xla")
+    pool_impl = config.model.pool_impl if config.model.pool_impl != "auto" else ("mask_vjp" if on_cpu else "xla")
     return ModelSpec(
+        conv_impl=conv_impl,
+        pool_impl=pool_impl,
         image_size=int(dataset.images.shape[2]),
         decoder_kind=config.model.decoder_kind,
         frame_dt=float(dataset.metadata["dt"]) if time_unit == "seconds" else 1.0,
@@ -109,6 +177,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     Returns:
       The final train state.
     """
+    validate_config(config)
     workdir = pathlib.Path(workdir)
     dataset = data.load_dataset(config.dataset.path)
     num_trajectories, num_frames = dataset.images.shape[:2]
@@ -132,7 +201,29 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     )  # fmt: skip
     spec = model_spec_from_config(config, dataset)
     recipe = recipe_from_config(config, total_steps)
-    return _train(spec, recipe, loop, dataset, splits, workdir)
+    state = _train(spec, recipe, loop, dataset, splits, workdir)
+    if jax.process_index() == 0:
+        report = autoencoder_report(spec, state, dataset, splits)
+        (workdir / "autoencoder_report.json").write_text(json.dumps(report, indent=2) + "\n")
+        for split, figures in report.items():
+            logging.info(
+                "%s: reconstruction MSE %.5f (mean image %.5f)",
+                split,
+                figures["reconstruction_mse"],
+                figures["mean_image_mse"],
+            )
+    return state
+
+
+def autoencoder_report(spec: ModelSpec, state: train_step.TrainState, dataset, splits) -> dict:
+    """`so3jax.evaluate.reconstruction_report` of the val and test splits of a trained state."""
+    variables = jax.tree.map(_host, {"params": state.params, "batch_stats": state.batch_stats})
+    mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
+    return {
+        split: evaluate.reconstruction_report(spec, variables, dataset.images[splits[split]], mean_image)
+        for split in ("val", "test")
+        if len(splits[split])
+    }
 
 
 def _train(spec, recipe, loop: LoopSpec, dataset, splits, workdir: pathlib.Path) -> train_step.TrainState:

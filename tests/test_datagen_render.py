@@ -136,3 +136,36 @@ def test_worker_ranges_cover_every_trajectory_once():
         ranges = render.trajectory_ranges(count, workers)
         covered = np.concatenate([np.arange(start, stop) for start, stop in ranges])
         np.testing.assert_array_equal(covered, np.arange(count))
+
+
+OSMESA_SCRIPT = """
+import sys
+import numpy as np
+from scipy.spatial.transform import Rotation
+import datagen
+from datagen import render, scene
+body = scene.get_preset("uniform_prism").body
+with render.FrameRenderer(scene.scene_xml(body, image_size=28), 28) as frame_renderer:
+    frames = np.stack([frame_renderer.render(r) for r in Rotation.random(6, random_state=3).as_matrix()])
+np.save(sys.argv[1], frames)
+"""
+
+
+def test_osmesa_renders_the_same_pixels_as_egl(tmp_path):
+    # Both backends are Mesa's llvmpipe; a fresh process is needed because MuJoCo reads
+    # MUJOCO_GL once, on first import.
+    import subprocess
+    import sys
+
+    frames = {}
+    for backend in ("egl", "osmesa"):
+        environment = dict(os.environ, MUJOCO_GL=backend, PYOPENGL_PLATFORM=backend)
+        subprocess.run(
+            [sys.executable, "-c", OSMESA_SCRIPT, str(tmp_path / backend)],
+            env=environment,
+            check=True,
+            capture_output=True,
+        )
+        frames[backend] = np.load(tmp_path / f"{backend}.npy")
+    assert frames["egl"].max() > 0
+    np.testing.assert_array_equal(frames["osmesa"], frames["egl"])

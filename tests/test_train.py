@@ -12,11 +12,12 @@ import textwrap
 
 import chex
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from experiments.configs import test as test_config
-from so3jax import data, metrics_log, train, train_step, windows
+from so3jax import data, metrics_log, model, train, train_step, windows
 from so3jax.model import ModelSpec
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -83,14 +84,33 @@ def test_resumed_run_ends_with_the_same_parameters_as_an_uninterrupted_one(tiny_
     assert any((tmp_path / "straight" / "checkpoints" / "best").iterdir())
 
 
-def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_path):
+def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_path, monkeypatch):
     train.train_and_evaluate(make_config(tiny_dataset, training__num_steps=4), tmp_path)
-    config = make_config(tiny_dataset)
-    config.loss_weights.energy = float("inf")
-    with pytest.raises(train.NonFiniteLossError, match=r"non-finite total \(weighted\), gradient at step 4"):
-        train.train_and_evaluate(config, tmp_path)
+    # From step 4 on, the energy term is NaN (as a bad inertia or an overflow would make it).
+    monkeypatch.setattr(model, "energy_loss", lambda momenta, inverse_inertia: jnp.float32(jnp.nan) * jnp.sum(momenta))
+    with pytest.raises(train.NonFiniteLossError, match=r"non-finite energy, total \(weighted\), gradient at step 4"):
+        train.train_and_evaluate(make_config(tiny_dataset), tmp_path)
     # The last good checkpoint is untouched and nothing later was written.
     assert sorted(p.name for p in (tmp_path / "checkpoints" / "latest").iterdir() if p.name.isdigit()) == ["4"]
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("model.decoder_kind", "conv", "must be one of"),
+        ("training.seq_len", 2, "must be at least 3"),
+        ("training.batch_size", 0, "must be positive"),
+        ("loss_weights.energy", float("inf"), "must be finite"),
+        ("model.initial_inertia", (1.0, -1.0, 1.0), "must be 3 positive"),
+    ],
+)
+def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_path, field, value, message):
+    config = make_config(tiny_dataset)
+    section, name = field.split(".")
+    config[section][name] = value
+    with pytest.raises(ValueError, match=f"config\\.{field} {message}"):
+        train.train_and_evaluate(config, tmp_path)
+    assert not (tmp_path / "checkpoints").exists()
 
 
 SHARDED_SCRIPT = textwrap.dedent(

@@ -40,6 +40,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.model.decoder_kind = "mirror"  # the paper's shapes; "upsample" is faster on CPU
     config.model.time_unit = "seconds"  # the paper's dt = 1e-3; "frames" measures time in frames
     config.model.solver = "rk4"
+    # so3jax.layers implementations (same mathematics): "auto" takes the custom CPU
+    # gradients on CPU and plain XLA on GPU (BUILD_NOTES.md, "Fast CPU layers").
+    config.model.conv_impl = "auto"
+    config.model.pool_impl = "auto"
     config.model.initial_inertia = (1.0, 1.0, 1.0)  # J at initialisation: isotropic
 
     config.loss_weights = ml_collections.ConfigDict()

@@ -1,0 +1,37 @@
+"""A CPU-sized run that shows the autoencoder learning: what `make run` does.
+
+    python -m experiments.run --config=experiments/configs/quickstart.py --workdir=runs/quickstart
+
+Generates 200 uniform-prism trajectories x 100 frames (a few seconds), then trains
+QUICKSTART_STEPS steps at batch 32 on 2 CPU cores (about 10 minutes) and prints the
+test reconstruction MSE next to the mean-image MSE. Departures from the paper's recipe,
+each chosen because it made the first minutes of learning visible on a CPU (see
+BUILD_NOTES.md, "Model and training"): the faster "upsample" decoder, time measured in
+frames (so pi and the energy are O(0.1-1), not O(100-1e4), and do not swamp the image
+terms), an autoencoder-only warm-up with a linear ramp of the other terms after it, and
+windows of 5 frames.
+"""
+
+from experiments.configs import default
+
+QUICKSTART_STEPS = 1500
+
+
+def get_config():
+    """Returns the quickstart config."""
+    config = default.get_config()
+    generation = config.dataset.generation
+    generation.preset = "uniform_prism"
+    generation.num_trajectories = 200
+    config.model.decoder_kind = "upsample"
+    config.model.time_unit = "frames"
+    config.recipe.ae_warmup_steps = 500
+    config.recipe.dynamics_ramp_steps = 500
+    config.training.batch_size = 32
+    config.training.seq_len = 5
+    config.training.num_steps = QUICKSTART_STEPS
+    config.training.log_every = 50
+    config.training.eval_every = 250
+    config.training.checkpoint_every = 250
+    config.training.val_windows = 256
+    return config

@@ -1,0 +1,260 @@
+"""Convolution building blocks for the encoder and decoder, with fast CPU gradients.
+
+Every function takes NHWC float arrays and 3x3 HWIO kernels (the layout of
+`flax.linen.Conv`). Each has an `impl` argument that picks how the *same mathematics* is
+computed:
+
+- `"xla"`: plain `lax.conv_general_dilated` / `flax.linen.max_pool`, differentiated by JAX.
+  The fastest choice on GPU, and the reference every other implementation is tested against.
+- `"matmul_vjp"` (convolutions): the same forward `lax.conv`, with a `jax.custom_vjp`
+  backward. JAX's own conv transpose rules hand XLA's CPU backend convolutions (kernel
+  gradients, padded input gradients) that it runs far below its matmul rate; here the
+  kernel gradient is nine matrix products, one per kernel position,
+  `dK[i, j] = X_pad[:, i:i+Ho, j:j+Wo, :]^T dY`, and the input gradient is an ordinary
+  convolution of `dY` with the spatially flipped, in/out-swapped kernel.
+- `"mask_vjp"` (max-pool): a reshape-max forward and a backward that routes each output's
+  cotangent to the *first* maximum of its 2x2 window (row-major), which is exactly the
+  convention of XLA's `select_and_scatter` used by `flax.linen.max_pool`.
+
+The custom-VJP implementations are reverse-mode only (`jax.grad`, `jax.vjp`); `jax.jvp`
+through them raises, so forward-mode users take `impl="xla"`. BUILD_NOTES.md, "Fast CPU
+layers", has the measured speed of each implementation and the recommended defaults.
+"""
+
+import functools
+from collections.abc import Callable
+from typing import Literal
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from so3jax.typing import Array, Float
+
+# Local aliases: image batches and 3x3 kernels appear only in this file and the networks.
+Images = Float[Array, "batch height width channels"]
+Kernel3x3 = Float[Array, "3 3 in_channels out_channels"]
+Bias = Float[Array, "out_channels"]
+
+Padding = Literal["VALID", "SAME", "FULL"]
+ConvImpl = Literal["xla", "matmul_vjp"]
+PoolImpl = Literal["xla", "mask_vjp"]
+
+# Zero-padding on each side for a 3x3 kernel: FULL is the padding of a stride-1 VALID
+# transposed convolution, so it maps 8 -> 10 as the decoder's mirror of a VALID conv.
+_PAD = {"VALID": 0, "SAME": 1, "FULL": 2}
+_DIMENSION_NUMBERS = ("NHWC", "HWIO", "NHWC")
+
+
+def _xla_conv(x: Images, kernel: Kernel3x3, pad: int) -> Images:
+    return lax.conv_general_dilated(x, kernel, (1, 1), ((pad, pad), (pad, pad)), dimension_numbers=_DIMENSION_NUMBERS)
+
+
+def _pad_spatial(x: Images, pad: int) -> Images:
+    return jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0))) if pad else x
+
+
+def _input_grad(dy: Images, kernel: Kernel3x3, pad: int) -> Images:
+    # The adjoint of a correlation padded by p is a correlation with the flipped kernel
+    # padded by 2 - p: a forward conv, which XLA's CPU backend runs fast.
+    return _xla_conv(dy, jnp.flip(kernel, (0, 1)).swapaxes(2, 3), 2 - pad)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _conv_matmul_vjp(x: Images, kernel: Kernel3x3, pad: int) -> Images:
+    return _xla_conv(x, kernel, pad)
+
+
+def _conv_matmul_vjp_fwd(x, kernel, pad):
+    return _xla_conv(x, kernel, pad), (x, kernel)
+
+
+def _conv_matmul_vjp_bwd(pad, residuals, dy):
+    x, kernel = residuals
+    x_padded = _pad_spatial(x, pad)
+    out_h, out_w, cin, cout = dy.shape[1], dy.shape[2], kernel.shape[2], kernel.shape[3]
+    dy_rows = dy.reshape(-1, cout)
+    kernel_grad = jnp.stack(
+        [
+            jnp.stack([x_padded[:, i : i + out_h, j : j + out_w, :].reshape(-1, cin).T @ dy_rows for j in range(3)])
+            for i in range(3)
+        ]
+    )
+    return _input_grad(dy, kernel, pad), kernel_grad
+
+
+_conv_matmul_vjp.defvjp(_conv_matmul_vjp_fwd, _conv_matmul_vjp_bwd)
+
+
+_CONV_IMPLS: dict[str, Callable[[Images, Kernel3x3, int], Images]] = {
+    "xla": _xla_conv,
+    "matmul_vjp": _conv_matmul_vjp,
+}
+
+
+def conv2d(
+    x: Images, kernel: Kernel3x3, bias: Bias | None = None, *, padding: Padding = "VALID", impl: ConvImpl = "xla"
+) -> Images:
+    """A 3x3, stride-1 cross-correlation `y[n,h,w,o] = sum_{i,j,c} x_pad[n,h+i,w+j,c] K[i,j,c,o] + b[o]`.
+
+    The same operation as `flax.linen.Conv(features, (3, 3), padding=padding)`; `"FULL"` pads
+    2 pixels a side, which is `flax.linen.ConvTranspose(features, (3, 3), padding="VALID")`.
+
+    Args:
+        x: images, NHWC.
+        kernel: HWIO kernel of shape `(3, 3, C_in, C_out)`.
+        bias: `(C_out,)`, or None for no bias.
+        padding: `"VALID"` (H -> H - 2), `"SAME"` (H -> H) or `"FULL"` (H -> H + 2).
+        impl: `"xla"` or `"matmul_vjp"` (module docstring); both compute the same values and
+            gradients up to float rounding.
+
+    Returns:
+        The convolved images, `(N, H', W', C_out)`.
+    """
+    if kernel.shape[:2] != (3, 3):
+        raise ValueError(f"conv2d takes 3x3 kernels, got kernel shape {kernel.shape}")
+    if padding not in _PAD:
+        raise ValueError(f"padding must be one of {sorted(_PAD)}, got {padding!r}")
+    if impl not in _CONV_IMPLS:
+        raise ValueError(f"impl must be one of {sorted(_CONV_IMPLS)}, got {impl!r}")
+    y = _CONV_IMPLS[impl](x, kernel, _PAD[padding])
+    return y if bias is None else y + bias
+
+
+def _max_pool_reshape(x: Images) -> Images:
+    n, h, w, c = x.shape
+    return x.reshape(n, h // 2, 2, w // 2, 2, c).max(axis=(2, 4))
+
+
+@jax.custom_vjp
+def _max_pool_mask_vjp(x: Images) -> Images:
+    return _max_pool_reshape(x)
+
+
+def _max_pool_mask_vjp_fwd(x):
+    y = _max_pool_reshape(x)
+    return y, (x, y)
+
+
+def _max_pool_mask_vjp_bwd(residuals, dy):
+    x, y = residuals
+    n, h, w, c = x.shape
+    windows = x.reshape(n, h // 2, 2, w // 2, 2, c)
+    # Exactly one element of each window takes the cotangent: the first maximum in
+    # row-major order (select_and_scatter's choice), or the last element when none
+    # compares equal (a NaN window), so the result is always the gradient of one branch
+    # of the max, a valid subgradient. Autodiff of the reshape-max would instead split it
+    # evenly among ties, and select_and_scatter itself is slow on CPU.
+    taken = jnp.zeros_like(y, dtype=bool)
+    grads = []
+    for a, b in ((0, 0), (0, 1), (1, 0)):
+        first = (windows[:, :, a, :, b] == y) & ~taken
+        taken = taken | first
+        grads.append(jnp.where(first, dy, 0))
+    grads.append(jnp.where(taken, 0, dy))
+    top = jnp.stack(grads[:2], axis=3)
+    bottom = jnp.stack(grads[2:], axis=3)
+    return (jnp.stack([top, bottom], axis=2).reshape(n, h, w, c),)
+
+
+_max_pool_mask_vjp.defvjp(_max_pool_mask_vjp_fwd, _max_pool_mask_vjp_bwd)
+
+
+def max_pool_2x2(x: Images, *, impl: PoolImpl = "xla") -> Images:
+    """2x2 max-pool with stride 2, `flax.linen.max_pool(x, (2, 2), (2, 2), "VALID")`.
+
+    An odd trailing row or column is dropped, as with VALID pooling. With ties in a window
+    both implementations send the gradient to the first maximum in row-major order.
+
+    Args:
+        x: images, NHWC.
+        impl: `"xla"` (reduce_window, select_and_scatter backward) or `"mask_vjp"`.
+
+    Returns:
+        `(N, H // 2, W // 2, C)`.
+    """
+    if impl == "xla":
+        return nn.max_pool(x, (2, 2), strides=(2, 2), padding="VALID")
+    if impl != "mask_vjp":
+        raise ValueError(f"impl must be 'xla' or 'mask_vjp', got {impl!r}")
+    h, w = x.shape[1] // 2 * 2, x.shape[2] // 2 * 2
+    return _max_pool_mask_vjp(x[:, :h, :w, :])
+
+
+def upsample_nearest_2x(x: Images) -> Images:
+    """Nearest-neighbour 2x upsampling, `y[n, h, w, c] = x[n, h // 2, w // 2, c]`.
+
+    Args:
+        x: images, NHWC.
+
+    Returns:
+        `(N, 2H, 2W, C)`; its gradient sums each 2x2 block (a broadcast's transpose).
+    """
+    n, h, w, c = x.shape
+    return jnp.broadcast_to(x[:, :, None, :, None, :], (n, h, 2, w, 2, c)).reshape(n, 2 * h, 2 * w, c)
+
+
+class Conv3x3(nn.Module):
+    """`conv2d` as a Flax module; its parameters are interchangeable with `nn.Conv(features, (3, 3))`.
+
+    Attributes:
+        features: output channels.
+        padding: `"VALID"`, `"SAME"` or `"FULL"` (`conv2d`).
+        impl: `conv2d`'s implementation.
+        use_bias: whether to add a bias.
+        dtype: computation dtype; None promotes inputs and parameters like `nn.Conv`.
+        param_dtype: parameter dtype.
+        kernel_init, bias_init: the initialisers, `nn.Conv`'s defaults.
+    """
+
+    features: int
+    padding: Padding = "VALID"
+    impl: ConvImpl = "xla"
+    use_bias: bool = True
+    dtype: jnp.dtype | None = None
+    param_dtype: jnp.dtype = jnp.float32
+    kernel_init: Callable = nn.linear.default_kernel_init
+    bias_init: Callable = nn.initializers.zeros_init()
+
+    @nn.compact
+    def __call__(self, x: Images) -> Images:
+        """Convolves `x` (NHWC) with the module's kernel.
+
+        Args:
+            x: images, NHWC.
+
+        Returns:
+            `(N, H', W', features)`.
+        """
+        # Same names, shapes and initialiser calls as nn.Conv, so the same key gives the same
+        # parameters and checkpoints load into either module.
+        kernel = self.param("kernel", self.kernel_init, (3, 3, x.shape[-1], self.features), self.param_dtype)
+        bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype) if self.use_bias else None
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        return conv2d(x, kernel, bias, padding=self.padding, impl=self.impl)
+
+
+class ConvTranspose3x3(Conv3x3):
+    """Stride-1 transposed 3x3 convolution (H -> H + 2), interchangeable with `nn.ConvTranspose(f, (3, 3), padding="VALID")`.
+
+    `nn.ConvTranspose` with `transpose_kernel=False` is a correlation over input padded by
+    2 with the kernel as stored, so this is `Conv3x3` with `padding="FULL"`; writing it as
+    padding + conv rather than `lax.conv_transpose` lets it use the fast gradients.
+    """
+
+    padding: Padding = "FULL"
+
+
+class MaxPool2x2(nn.Module):
+    """`max_pool_2x2` as a Flax module (no parameters).
+
+    Attributes:
+        impl: `"xla"` or `"mask_vjp"`.
+    """
+
+    impl: PoolImpl = "xla"
+
+    def __call__(self, x: Images) -> Images:
+        """Pools `x` (NHWC) to `(N, H // 2, W // 2, C)`."""
+        return max_pool_2x2(x, impl=self.impl)
