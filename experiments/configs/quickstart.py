@@ -14,7 +14,7 @@ windows of 5 frames.
 
 from experiments.configs import default
 
-QUICKSTART_STEPS = 1500
+QUICKSTART_STEPS = 1000
 
 
 def get_config():
