@@ -165,3 +165,15 @@ def test_batch_size_must_divide_over_devices(tiny_dataset, tmp_path, monkeypatch
     monkeypatch.setattr(jax, "devices", lambda: [object()] * 3)
     with pytest.raises(ValueError, match="batch_size"):
         train.train_and_evaluate(make_config(tiny_dataset), tmp_path)
+
+
+def test_an_existing_dataset_is_reused_only_when_it_matches_the_config(tiny_dataset):
+    from experiments import datasets
+
+    config = make_config(tiny_dataset)
+    before = (tiny_dataset / "images.npy").stat().st_mtime_ns
+    assert datasets.ensure_dataset(config, show_progress=False) == tiny_dataset
+    assert (tiny_dataset / "images.npy").stat().st_mtime_ns == before  # not regenerated
+    config.dataset.generation.num_frames = 20
+    with pytest.raises(ValueError, match="num_frames=12 but config.dataset.generation.num_frames=20"):
+        datasets.ensure_dataset(config, show_progress=False)
