@@ -10,6 +10,7 @@ import pathlib
 import ml_collections
 
 from datagen import generate
+from experiments.configs.default import dataset_path
 from so3jax import data
 
 # Generation fields that define the data; num_workers, for one, does not.
@@ -27,8 +28,6 @@ DEFINING_FIELDS = (
 
 def resolve_dataset_path(config: ml_collections.ConfigDict) -> pathlib.Path:
     """``config.dataset.path``, or the name derived from the generation fields."""
-    from experiments.configs.default import dataset_path
-
     return pathlib.Path(config.dataset.path or dataset_path(config.dataset.generation))
 
 
