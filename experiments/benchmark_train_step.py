@@ -28,6 +28,7 @@ _SEQ_LEN = flags.DEFINE_integer("seq_len", 10, "window length")
 _DECODER_KIND = flags.DEFINE_enum("decoder_kind", "mirror", ["mirror", "upsample"], "decoder variant")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "timed steps per batch size")
 _CONV_IMPL = flags.DEFINE_enum("conv_impl", "xla", ["xla", "matmul_vjp"], "so3jax.layers convolution implementation")
+_CHUNK = flags.DEFINE_integer("conv_chunk_size", 0, "images per chunk of the convolution blocks (0: none)")
 _POOL_IMPL = flags.DEFINE_enum("pool_impl", "xla", ["xla", "mask_vjp"], "so3jax.layers max-pool implementation")
 
 
@@ -78,13 +79,16 @@ def main(argv):
     del argv
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} x{jax.device_count()}; "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; decoder {_DECODER_KIND.value}, "
-          f"conv {_CONV_IMPL.value}, pool {_POOL_IMPL.value}")  # fmt: skip
+          f"conv {_CONV_IMPL.value}, pool {_POOL_IMPL.value}, chunk {_CHUNK.value}")  # fmt: skip
     print(f"float32 matmul 1024^3: {matmul_gflops():.1f} GFLOP/s")
     print(
         f"{'batch':>6s} {'compile s':>10s} {'step s':>8s} {'images/s':>9s} {'GFLOP/step':>11s} {'GFLOP/s':>8s}  min-max s"
     )
     for batch_size in (int(b) for b in _BATCH_SIZES.value):
-        spec = model.ModelSpec(decoder_kind=_DECODER_KIND.value, conv_impl=_CONV_IMPL.value, pool_impl=_POOL_IMPL.value)
+        spec = model.ModelSpec(
+            decoder_kind=_DECODER_KIND.value, conv_impl=_CONV_IMPL.value, pool_impl=_POOL_IMPL.value,
+            conv_chunk_size=_CHUNK.value,
+        )  # fmt: skip
         r = time_train_step(batch_size, _SEQ_LEN.value, spec, _REPEATS.value)
         print(
             f"{r['batch']:6d} {r['compile_s']:10.1f} {r['step_s']:8.3f} {r['images_per_s']:9.1f} "

@@ -49,6 +49,7 @@ class ModelSpec:
       initial_inertia: ``J`` at initialisation (isotropic by default).
       conv_impl: `so3jax.layers` convolution implementation (same mathematics).
       pool_impl: `so3jax.layers` max-pool implementation (same mathematics).
+      conv_chunk_size: images per chunk of the convolution blocks (0: no chunking).
     """
 
     image_size: int = 28
@@ -58,6 +59,7 @@ class ModelSpec:
     initial_inertia: tuple[float, float, float] = (1.0, 1.0, 1.0)
     conv_impl: str = "xla"
     pool_impl: str = "xla"
+    conv_chunk_size: int = 0
 
 
 class WindowPrediction(NamedTuple):
@@ -84,8 +86,11 @@ class WindowPrediction(NamedTuple):
 
 def networks(spec: ModelSpec) -> tuple[Encoder, Decoder]:
     """The encoder and decoder modules of a model spec."""
-    encoder = Encoder(conv_impl=spec.conv_impl, pool_impl=spec.pool_impl)
-    return encoder, Decoder(image_size=spec.image_size, kind=spec.decoder_kind, conv_impl=spec.conv_impl)
+    encoder = Encoder(conv_impl=spec.conv_impl, pool_impl=spec.pool_impl, chunk_size=spec.conv_chunk_size)
+    decoder = Decoder(
+        image_size=spec.image_size, kind=spec.decoder_kind, conv_impl=spec.conv_impl, chunk_size=spec.conv_chunk_size
+    )
+    return encoder, decoder
 
 
 def init_variables(spec: ModelSpec, *, key: jax.Array) -> Variables:

@@ -57,6 +57,56 @@ def _upsample_nearest_2x(x: jax.Array) -> jax.Array:
     return jnp.repeat(jnp.repeat(x, 2, axis=-3), 2, axis=-2)
 
 
+class _EncoderBlock(nn.Module):
+    """conv, ELU, conv, ELU, max-pool: per-example, so it may run in chunks (`_per_example`)."""
+
+    features: int
+    conv_impl: ConvImpl
+    pool_impl: PoolImpl
+
+    @nn.compact
+    def __call__(self, carry, x):
+        x = nn.elu(Conv3x3(self.features, "VALID", impl=self.conv_impl)(x))
+        x = nn.elu(Conv3x3(self.features, "VALID", impl=self.conv_impl)(x))
+        return carry, MaxPool2x2(impl=self.pool_impl)(x)
+
+
+class _MirrorDecoderBlock(nn.Module):
+    """upsample, ELU, FULL conv, ELU, FULL conv: the mirror of `_EncoderBlock`, per-example.
+
+    A stride-1 VALID transposed 3x3 convolution is a VALID convolution of the input
+    padded by 2 ("FULL"): same function class, faster gradients on CPU.
+    """
+
+    features: tuple[int, int]
+    conv_impl: ConvImpl
+
+    @nn.compact
+    def __call__(self, carry, x):
+        x = nn.elu(_upsample_nearest_2x(x))
+        x = nn.elu(Conv3x3(self.features[0], "FULL", impl=self.conv_impl)(x))
+        return carry, Conv3x3(self.features[1], "FULL", impl=self.conv_impl)(x)
+
+
+def _per_example(block: type[nn.Module], x: jax.Array, chunk_size: int, name: str, **fields) -> jax.Array:
+    """Applies a per-example block to ``x``, in chunks of ``chunk_size`` examples if > 0.
+
+    The blocks hold no batch norm, so chunking changes nothing but the order of work: the
+    result and its gradients equal the one-shot application (tested). On CPU it keeps a
+    chunk's activations in cache (1.75x on the conv stacks at batch 256, BUILD_NOTES.md).
+    The parameters are broadcast to every chunk (`nn.scan`), so both paths have the same
+    parameter tree. The last chunk is padded with zeros, which are dropped afterwards.
+    """
+    count = x.shape[0]
+    if chunk_size <= 0 or count <= chunk_size:
+        return block(name=name, **fields)(None, x)[1]
+    num_chunks = -(-count // chunk_size)
+    padded = jnp.concatenate([x, jnp.zeros((num_chunks * chunk_size - count, *x.shape[1:]), x.dtype)])
+    scanned = nn.scan(block, variable_broadcast="params", split_rngs={"params": False}, length=num_chunks)
+    _, outputs = scanned(name=name, **fields)(None, padded.reshape(num_chunks, chunk_size, *x.shape[1:]))
+    return outputs.reshape(num_chunks * chunk_size, *outputs.shape[2:])[:count]
+
+
 class Encoder(nn.Module):
     """Image -> R^6 (the paper's encoder table, with its channel typos fixed).
 
@@ -64,10 +114,13 @@ class Encoder(nn.Module):
       conv_impl: how the 3x3 convolutions are computed (`so3jax.layers`: same
         mathematics, ``"matmul_vjp"`` has faster CPU gradients).
       pool_impl: how the 2x2 max-pools are computed.
+      chunk_size: run the convolution blocks over chunks of this many images (0: all
+        at once); same results, better cache use on CPU.
     """
 
     conv_impl: ConvImpl = "xla"
     pool_impl: PoolImpl = "xla"
+    chunk_size: int = 0
 
     @nn.compact
     def __call__(self, images: Images, *, train: bool) -> Latents:
@@ -81,10 +134,11 @@ class Encoder(nn.Module):
           ``(B, 6)``: the unnormalised ``(u, v)`` of each image.
         """
         x = images
-        for features in (16, 32):
-            x = nn.elu(Conv3x3(features, "VALID", impl=self.conv_impl)(x))
-            x = nn.elu(Conv3x3(features, "VALID", impl=self.conv_impl)(x))
-            x = MaxPool2x2(impl=self.pool_impl)(x)
+        for index, features in enumerate((16, 32)):
+            x = _per_example(
+                _EncoderBlock, x, self.chunk_size, f"block_{index}",
+                features=features, conv_impl=self.conv_impl, pool_impl=self.pool_impl,
+            )  # fmt: skip
             x = _batch_norm(train)(x)
         x = x.reshape(x.shape[0], -1)
         x = _batch_norm(train)(nn.elu(nn.Dense(120)(x)))
@@ -101,11 +155,13 @@ class Decoder(nn.Module):
         max-unpooling, stride-1 transposed convolutions as full-padding convolutions);
         ``"upsample"`` starts at ``image_size / 4`` with SAME convolutions.
       conv_impl: how the 3x3 convolutions are computed, as in `Encoder`.
+      chunk_size: as in `Encoder` (the mirror decoder's convolution blocks).
     """
 
     image_size: int = 28
     kind: DecoderKind = "mirror"
     conv_impl: ConvImpl = "xla"
+    chunk_size: int = 0
 
     @nn.compact
     def __call__(self, latents: Latents, *, train: bool) -> Images:
@@ -128,16 +184,10 @@ class Decoder(nn.Module):
             side = encoder_feature_size(self.image_size)
             x = nn.Dense(32 * side * side)(x).reshape(-1, side, side, 32)
             x = _batch_norm(train)(x)
-            # A stride-1 VALID transposed 3x3 convolution is a VALID convolution of the
-            # input padded by 2 ("FULL"): same function class, faster gradients on CPU.
-            full = "FULL"
-            x = nn.elu(_upsample_nearest_2x(x))
-            x = nn.elu(conv(32, full)(x))
-            x = conv(16, full)(x)
+            block = dict(conv_impl=self.conv_impl)
+            x = _per_example(_MirrorDecoderBlock, x, self.chunk_size, "block_0", features=(32, 16), **block)
             x = _batch_norm(train)(x)
-            x = nn.elu(_upsample_nearest_2x(x))
-            x = nn.elu(conv(16, full)(x))
-            x = conv(3, full)(x)
+            x = _per_example(_MirrorDecoderBlock, x, self.chunk_size, "block_1", features=(16, 3), **block)
         elif self.kind == "upsample":
             side = self.image_size // 4
             if side * 4 != self.image_size:

@@ -31,6 +31,10 @@ from so3jax.metrics_log import MetricsLog
 from so3jax.model import ModelSpec
 
 
+# Images per chunk of the convolution blocks on CPU (BUILD_NOTES.md, "Speed").
+CPU_CONV_CHUNK_SIZE = 80
+
+
 class NonFiniteLossError(FloatingPointError):
     """A loss term or the gradient was NaN or infinite; names the step and the culprits."""
 
@@ -120,7 +124,10 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
     on_cpu = jax.default_backend() == "cpu"
     conv_impl = config.model.conv_impl if config.model.conv_impl != "auto" else ("matmul_vjp" if on_cpu else "xla")
     pool_impl = config.model.pool_impl if config.model.pool_impl != "auto" else ("mask_vjp" if on_cpu else "xla")
+    chunk_size = int(config.model.conv_chunk_size)
+    chunk_size = (CPU_CONV_CHUNK_SIZE if on_cpu else 0) if chunk_size < 0 else chunk_size
     return ModelSpec(
+        conv_chunk_size=chunk_size,
         conv_impl=conv_impl,
         pool_impl=pool_impl,
         image_size=int(dataset.images.shape[2]),

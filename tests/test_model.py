@@ -109,3 +109,29 @@ def test_inertia_parameters_start_isotropic_and_are_learnable():
         inertia.spd_from_params(variables["params"]["inertia"]), np.diag([1.0, 2.0, 3.0]), rtol=1e-6
     )
     np.testing.assert_allclose(model.inverse_inertia_of(variables["params"]), np.diag([1.0, 1 / 2, 1 / 3]), rtol=1e-6)
+
+
+@pytest.mark.parametrize("conv_impl", ["matmul_vjp"])  # the CPU path, where chunking is on
+def test_chunked_convolution_blocks_give_the_same_losses_and_gradients(conv_impl):
+    # 2 windows x 4 frames: 8 encoder images and 14 decoder images, in chunks of 3 (so
+    # several chunks and a zero-padded last one) against one shot, with the same params.
+    frames = jax.random.uniform(jax.random.key(1), (2, 4, 28, 28, 3))
+    specs = [model.ModelSpec(conv_impl=conv_impl, pool_impl="mask_vjp", conv_chunk_size=size) for size in (0, 3)]
+    variables = model.init_variables(specs[0], key=jax.random.key(0))
+    chunked_variables = model.init_variables(specs[1], key=jax.random.key(0))
+    assert jax.tree.structure(chunked_variables) == jax.tree.structure(variables)
+
+    def loss(params, spec):
+        prediction, _ = model.predict_windows(
+            spec, {"params": params, "batch_stats": variables["batch_stats"]}, frames, train=True
+        )
+        terms = model.loss_terms(frames, prediction)
+        return terms["ae"] + terms["dyn"] + terms["latent_rotation"]
+
+    values, grads = zip(*[jax.value_and_grad(loss)(variables["params"], spec) for spec in specs], strict=True)
+    np.testing.assert_allclose(values[1], values[0], rtol=1e-5)
+    # Biases right before a batch norm have a zero gradient in exact arithmetic (rounding
+    # noise ~1e-11 here), so each leaf's tolerance has a floor set by the whole gradient.
+    floor = 1e-6 * max(float(np.abs(leaf).max()) for leaf in jax.tree.leaves(grads[0]))
+    for chunked, whole in zip(jax.tree.leaves(grads[1]), jax.tree.leaves(grads[0]), strict=True):
+        np.testing.assert_allclose(chunked, whole, rtol=1e-3, atol=max(floor, 1e-4 * float(np.abs(whole).max())))

@@ -44,6 +44,9 @@ def get_config() -> ml_collections.ConfigDict:
     # gradients on CPU and plain XLA on GPU (BUILD_NOTES.md, "Fast CPU layers").
     config.model.conv_impl = "auto"
     config.model.pool_impl = "auto"
+    # Images per chunk of the per-example convolution blocks (same results); -1: 80 on
+    # CPU, where it keeps activations in cache, and no chunking elsewhere; 0: none.
+    config.model.conv_chunk_size = -1
     config.model.initial_inertia = (1.0, 1.0, 1.0)  # J at initialisation: isotropic
 
     config.loss_weights = ml_collections.ConfigDict()
