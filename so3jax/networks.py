@@ -93,7 +93,7 @@ def _per_example(block: type[nn.Module], x: jax.Array, chunk_size: int, name: st
 
     The blocks hold no batch norm, so chunking changes nothing but the order of work: the
     result and its gradients equal the one-shot application (tested). On CPU it keeps a
-    chunk's activations in cache (1.75x on the conv stacks at batch 256, BUILD_NOTES.md).
+    chunk's activations in cache (train step at batch 256: 367 -> 521 images/s, BUILD_NOTES.md).
     The parameters are broadcast to every chunk (`nn.scan`), so both paths have the same
     parameter tree. The last chunk is padded with zeros, which are dropped afterwards.
     """

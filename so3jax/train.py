@@ -30,7 +30,6 @@ from so3jax.losses import LossWeights
 from so3jax.metrics_log import MetricsLog
 from so3jax.model import ModelSpec
 
-
 # Images per chunk of the convolution blocks on CPU (BUILD_NOTES.md, "Speed").
 CPU_CONV_CHUNK_SIZE = 80
 
@@ -208,7 +207,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     )  # fmt: skip
     spec = model_spec_from_config(config, dataset)
     recipe = recipe_from_config(config, total_steps)
-    state = _train(spec, recipe, loop, dataset, splits, workdir)
+    state = _train(spec, recipe, loop, order, dataset, splits, workdir)
     if jax.process_index() == 0:
         report = autoencoder_report(spec, state, dataset, splits)
         (workdir / "autoencoder_report.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -233,7 +232,9 @@ def autoencoder_report(spec: ModelSpec, state: train_step.TrainState, dataset, s
     }
 
 
-def _train(spec, recipe, loop: LoopSpec, dataset, splits, workdir: pathlib.Path) -> train_step.TrainState:
+def _train(
+    spec, recipe, loop: LoopSpec, order: windows.WindowOrder, dataset, splits, workdir: pathlib.Path
+) -> train_step.TrainState:
     devices = jax.devices()
     if loop.batch_size % len(devices):
         raise ValueError(
@@ -251,7 +252,6 @@ def _train(spec, recipe, loop: LoopSpec, dataset, splits, workdir: pathlib.Path)
     ]
     val_batch = min(loop.batch_size, len(val_index)) // len(devices) * len(devices)
     val_images = _to_global(dataset.images[splits["val"]], replicated) if val_batch else None
-    order = windows.WindowOrder(len(splits["train"]), num_frames, loop.seq_len, loop.batch_size, seed=loop.seed)
 
     optimizer = train_step.make_optimizer(recipe)
     init_key, train_key = jax.random.split(jax.random.key(loop.seed))
