@@ -20,9 +20,11 @@ $(STAMP): pyproject.toml constraints.txt .ci/system-packages
 	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
-# The quickstart: generate a small uniform-prism dataset, train ~10 minutes, report.
+# The quickstart: generate a small uniform-prism dataset, train ~10 minutes, evaluate.
 run: $(STAMP)
 	$(PY) -m experiments.run --config=experiments/configs/quickstart.py --workdir=$(WORKDIR)
+	$(PY) -m experiments.evaluate --workdir=$(WORKDIR)
+	@echo "figures: $(WORKDIR)/figures/  (eval.json: $(WORKDIR)/eval.json)"
 
 demo: $(STAMP)
 	$(PY) -m experiments.demo

@@ -1,23 +1,254 @@
-"""Evaluation of a trained model (first part: the autoencoder against the mean image).
+"""Evaluation of a trained model: rollout pixel MSE against reference rows, vmapped.
 
-`reconstruction_report` answers "has the autoencoder learned anything?": the pixel MSE of
-``D(E(I))`` on every frame of a split, next to the MSE of always answering the mean
-training image. One function for one trajectory, ``jax.vmap`` over trajectories, jitted.
-The rollout evaluation of the paper's table builds on these pieces.
+Protocol (the paper's table, "average pixel MSE over a 30 step unroll"), the same for
+every method so that their rows compare: for each trajectory, the scored frames are
+``first_scored_frame .. first_scored_frame + horizon - 1`` (frames 9 .. 38 by default).
+A method conditions on the frames just before them and on nothing else:
+
+- the Lie-Poisson model on 2 frames, ``first - 2`` and ``first - 1``: ``q_0`` and
+  ``pi_0 = J log(R_{first-2}^T R_{first-1}) / dt`` at frame ``first - 2``, rolled out
+  ``horizon + 1`` frames; the states of frames ``first ..`` are decoded;
+- the LSTM on 9 frames, ``first - 9 .. first - 1``, then recursively on its own output;
+- the Neural ODE on 1 frame, ``first - 1``, integrated ``horizon`` frames;
+- reference rows: "repeat last frame" answers frame ``first - 1`` at every scored step,
+  "mean training image" the mean frame of the training split, and "autoencoder" the
+  reconstruction ``D(E(I_t))`` of each scored frame from the frame itself (a floor for
+  any method that decodes through this autoencoder, not a prediction).
+
+Predicted frames are decoded from predicted rotations alone, except under the leaky
+decoder (``ModelSpec.unpool_with_ground_truth_indices``), which unpools a predicted
+frame with the pooling indices of the ground-truth frame of the same step, as the
+paper's public code did. The pixel MSE of one frame is the mean over its pixels and
+channels of the squared difference in [0, 1]; a trajectory's figure is the mean over its
+scored frames; tables report mean and standard deviation over trajectories, x 1e3.
+
+One function handles one trajectory (`rollout_trajectory`); `evaluate_split` jits its
+``jax.vmap`` over chunks of trajectories.
 """
+
+import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
-from so3jax import model
+from so3jax import baselines, dynamics, inertia, model, so3
+
+# The paper's conditioning frames per method (appendix "Baselines"; the model needs 2).
+CONDITIONING_FRAMES = {"lie_poisson": 2, "lstm": 9, "neural_ode": 1}
+MSE_SCALE = 1e3  # the paper's tables multiply pixel MSE by 1e3
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """Which frames condition and which are scored (module docstring).
+
+    Attributes:
+      first_scored_frame: index of the first scored frame; at least every method's
+        conditioning count.
+      horizon: number of scored frames.
+    """
+
+    first_scored_frame: int = 9
+    horizon: int = 30
+
+    def check(self, num_frames: int, conditioning: int) -> None:
+        """Raises ValueError when trajectories or conditioning do not fit the protocol."""
+        if self.horizon < 1:
+            raise ValueError(f"eval horizon must be at least 1, got {self.horizon}")
+        if self.first_scored_frame < conditioning:
+            raise ValueError(
+                f"eval first_scored_frame ({self.first_scored_frame}) must be at least the {conditioning} conditioning frames"
+            )
+        if self.first_scored_frame + self.horizon > num_frames:
+            raise ValueError(
+                f"trajectories of {num_frames} frames are too short to score frames {self.first_scored_frame}.."
+                f"{self.first_scored_frame + self.horizon - 1}"
+            )
+
+    @property
+    def num_frames(self) -> int:
+        """Frames of a trajectory the protocol reads."""
+        return self.first_scored_frame + self.horizon
+
+
+class TrajectoryRollout(NamedTuple):
+    """One trajectory's evaluation (``F = first_scored_frame``, ``H = horizon``).
+
+    Attributes:
+      predictions: ``(H, h, w, 3)`` predicted frames ``F .. F+H-1``.
+      reconstructions: ``(H, h, w, 3)`` ``D(E(I_t))`` of the same frames.
+      encoded_rotations: ``(F+H, 3, 3)`` encodings of frames ``0 .. F+H-1``.
+      predicted_rotations: ``(H, 3, 3)`` predicted rotations of frames ``F ..``.
+      predicted_momenta: ``(H+2, 3)`` Lie-Poisson rollout momenta of frames
+        ``F-2 .. F+H-1`` (model units); zeros for the baselines.
+    """
+
+    predictions: jax.Array
+    reconstructions: jax.Array
+    encoded_rotations: jax.Array
+    predicted_rotations: jax.Array
+    predicted_momenta: jax.Array
+
+
+def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, protocol: Protocol) -> TrajectoryRollout:
+    """Predicts the scored frames of one trajectory from its conditioning frames.
+
+    Args:
+      spec: the model spec (its ``dynamics`` picks the method).
+      variables: ``{"params", "batch_stats"}`` of a trained state.
+      frames: ``(T, h, w, 3)`` float frames in [0, 1], ``T >= protocol.num_frames``.
+      protocol: the scored frames.
+
+    Returns:
+      The `TrajectoryRollout`.
+    """
+    first, horizon = protocol.first_scored_frame, protocol.horizon
+    frames = frames[: protocol.num_frames]
+    params = variables["params"]
+    masks = None
+    if spec.unpool_with_ground_truth_indices:
+        (encoded, masks), _ = model.encode(spec, variables, frames, train=False, return_pool_masks=True)
+    else:
+        encoded, _ = model.encode(spec, variables, frames, train=False)
+    momenta = jnp.zeros((horizon + 2, 3), frames.dtype)
+    if spec.dynamics == "lie_poisson":
+        inertia_tensor = inertia.spd_from_params(params["inertia"])
+        start = model.initial_state(encoded[first - 2], encoded[first - 1], inertia_tensor, spec.frame_dt)
+        states = dynamics.rollout(
+            start.q, start.pi, jnp.linalg.inv(inertia_tensor), spec.frame_dt, horizon + 1, solver=spec.solver
+        )
+        predicted, momenta = so3.quaternion_to_rotation(states.q[2:]), states.pi
+    elif spec.dynamics == "lstm":
+        conditioning = baselines.latent_from_rotation(encoded[first - CONDITIONING_FRAMES["lstm"] : first])
+        predicted = baselines.rotation_from_latent(baselines.lstm_rollout(params["lstm"], conditioning, horizon))
+    else:
+        latents = baselines.neural_ode_rollout(
+            params["neural_ode"], baselines.latent_from_rotation(encoded[first - 1]), horizon
+        )
+        predicted = baselines.rotation_from_latent(latents[1:])
+    # Predicted and reconstructed scored frames in one decoder call; under the leaky
+    # decoder both unpool with the ground-truth frame's indices (the paper's leak).
+    to_decode = jnp.concatenate([predicted, encoded[first:]], axis=0)
+    pool_masks = None if masks is None else jax.tree.map(lambda m: jnp.concatenate([m[first:]] * 2), masks)
+    decoded, _ = model.decode(spec, variables, to_decode, train=False, pool_masks=pool_masks)
+    return TrajectoryRollout(
+        predictions=decoded[:horizon],
+        reconstructions=decoded[horizon:],
+        encoded_rotations=encoded,
+        predicted_rotations=predicted,
+        predicted_momenta=momenta,
+    )
+
+
+def frame_mse(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Pixel MSE of each frame: mean over the last three axes ``(h, w, 3)``."""
+    return jnp.mean((a - b) ** 2, axis=(-3, -2, -1))
+
+
+class SplitEvaluation(NamedTuple):
+    """`evaluate_split` of ``N`` trajectories (numpy; ``F``, ``H`` as `TrajectoryRollout`).
+
+    Attributes:
+      per_step_mse: row name -> ``(N, H)`` pixel MSE of each scored frame; rows
+        ``"prediction"`` (the method), ``"repeat_last_frame"``, ``"mean_training_image"``
+        and ``"autoencoder"``.
+      encoded_rotations: ``(N, F+H, 3, 3)``.
+      predicted_rotations: ``(N, H, 3, 3)``.
+      predicted_momenta: ``(N, H+2, 3)``.
+    """
+
+    per_step_mse: dict[str, np.ndarray]
+    encoded_rotations: np.ndarray
+    predicted_rotations: np.ndarray
+    predicted_momenta: np.ndarray
+
+
+def evaluate_split(
+    spec: model.ModelSpec,
+    variables,
+    images: np.ndarray,
+    mean_image: np.ndarray,
+    protocol: Protocol,
+    *,
+    chunk: int = 32,
+    description: str = "evaluate",
+    show_progress: bool = True,
+) -> SplitEvaluation:
+    """`rollout_trajectory` on every trajectory of a split, with the reference rows.
+
+    Args:
+      spec: the model spec.
+      variables: ``{"params", "batch_stats"}``.
+      images: ``(N, T, h, w, 3)`` uint8 frames (a memmap is read chunk by chunk).
+      mean_image: ``(h, w, 3)`` mean training frame in [0, 1].
+      protocol: the scored frames; checked against ``T`` and the method.
+      chunk: trajectories per jitted call; the last chunk is padded, so one compile.
+      description: progress-bar label.
+      show_progress: draw a progress bar.
+
+    Returns:
+      The `SplitEvaluation`.
+    """
+    protocol.check(images.shape[1], CONDITIONING_FRAMES[spec.dynamics])
+    first, count = protocol.first_scored_frame, protocol.num_frames
+    mean_image = jnp.asarray(mean_image, jnp.float32)
+
+    def one(variables, raw_frames):
+        frames = raw_frames.astype(jnp.float32) / 255.0
+        rollout = rollout_trajectory(spec, variables, frames, protocol)
+        scored = frames[first:count]
+        errors = {
+            "prediction": frame_mse(rollout.predictions, scored),
+            "repeat_last_frame": frame_mse(frames[first - 1], scored),
+            "mean_training_image": frame_mse(mean_image, scored),
+            "autoencoder": frame_mse(rollout.reconstructions, scored),
+        }
+        return errors, rollout.encoded_rotations, rollout.predicted_rotations, rollout.predicted_momenta
+
+    batched = jax.jit(jax.vmap(one, in_axes=(None, 0)))
+    outputs = []
+    for begin in tqdm(range(0, len(images), chunk), desc=description, unit="chunk", disable=not show_progress):
+        block = np.asarray(images[begin : begin + chunk, :count])
+        size = len(block)
+        if size < chunk:
+            block = np.concatenate([block, np.zeros((chunk - size, *block.shape[1:]), block.dtype)])
+        outputs.append(jax.tree.map(lambda x, size=size: np.asarray(x)[:size], batched(variables, block)))
+    errors, encoded, predicted, momenta = jax.tree.map(lambda *xs: np.concatenate(xs), *outputs)
+    return SplitEvaluation(
+        per_step_mse=errors, encoded_rotations=encoded, predicted_rotations=predicted, predicted_momenta=momenta
+    )
+
+
+def summarise(per_step_mse: np.ndarray) -> dict:
+    """Mean and spread of an ``(N, H)`` per-step MSE, x `MSE_SCALE` as the paper's tables.
+
+    Returns:
+      ``mean`` (over trajectories of each trajectory's mean over scored steps), ``std``
+      (over trajectories of that mean), ``per_step_mean`` and ``per_step_std`` (``H``
+      lists over trajectories) and ``num_trajectories``.
+    """
+    scaled = np.asarray(per_step_mse, np.float64) * MSE_SCALE
+    per_trajectory = scaled.mean(axis=1)
+    return {
+        "mean": float(per_trajectory.mean()),
+        "std": float(per_trajectory.std()),
+        "per_step_mean": scaled.mean(axis=0).tolist(),
+        "per_step_std": scaled.std(axis=0).tolist(),
+        "num_trajectories": int(scaled.shape[0]),
+    }
 
 
 def _trajectory_reconstruction_mse(spec: model.ModelSpec, variables, frames: jax.Array) -> jax.Array:
     """Per-frame MSE of ``D(E(I_t))`` for one trajectory ``(T, H, W, 3)`` in [0, 1]."""
-    rotations, _ = model.encode(spec, variables, frames, train=False)
-    decoded, _ = model.decode(spec, variables, rotations, train=False)
-    return jnp.mean((decoded - frames) ** 2, axis=(-3, -2, -1))
+    if spec.unpool_with_ground_truth_indices:
+        (rotations, masks), _ = model.encode(spec, variables, frames, train=False, return_pool_masks=True)
+    else:
+        (rotations, _), masks = model.encode(spec, variables, frames, train=False), None
+    decoded, _ = model.decode(spec, variables, rotations, train=False, pool_masks=masks)
+    return frame_mse(decoded, frames)
 
 
 def reconstruction_report(

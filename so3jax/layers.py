@@ -182,6 +182,25 @@ def max_pool_2x2(x: Images, *, impl: PoolImpl = "xla") -> Images:
     return _max_pool_mask_vjp(x[:, :h, :w, :])
 
 
+def max_pool_argmax_mask(x: Images) -> Images:
+    """One-hot position of each 2x2 window's maximum: the pooling indices, as a mask.
+
+    The first maximum in row-major order is chosen (the convention of `max_pool_2x2`'s
+    gradient and of PyTorch's ``return_indices``), so ``upsample_nearest_2x(pool(x)) *
+    mask`` is max-unpooling with ``x``'s own indices.
+
+    Args:
+        x: images, NHWC, with even height and width.
+
+    Returns:
+        ``x``'s shape, 1 at each window's argmax and 0 elsewhere (``x``'s dtype).
+    """
+    n, h, w, c = x.shape
+    windows = x.reshape(n, h // 2, 2, w // 2, 2, c).transpose(0, 1, 3, 5, 2, 4).reshape(n, h // 2, w // 2, c, 4)
+    one_hot = jax.nn.one_hot(jnp.argmax(windows, axis=-1), 4, dtype=x.dtype)
+    return one_hot.reshape(n, h // 2, w // 2, c, 2, 2).transpose(0, 1, 4, 2, 5, 3).reshape(n, h, w, c)
+
+
 def upsample_nearest_2x(x: Images) -> Images:
     """Nearest-neighbour 2x upsampling, `y[n, h, w, c] = x[n, h // 2, w // 2, c]`.
 

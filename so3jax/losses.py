@@ -10,6 +10,7 @@ Weights (`LossWeights`): the paper writes ``loss_gamma = 1 1 1 0.1`` for four we
 next to an unweighted ``L_ae``. We map them, in the order the paper lists its terms, to
 ``(L_dyn, L_latent_R, L_latent_pi, L_energy)``: total =
 ``w_ae L_ae + 1 L_dyn + 1 L_latent_R + 1 L_latent_pi + 0.1 L_energy`` with ``w_ae = 1``.
+The baselines replace the three latent terms by ``L_latent_z`` (`latent_vector_loss`).
 """
 
 from typing import NamedTuple
@@ -28,6 +29,7 @@ class LossWeights(NamedTuple):
     latent_rotation: float = 1.0
     latent_momentum: float = 1.0
     energy: float = 0.1
+    latent_vector: float = 1.0
 
 
 def reconstruction_loss(
@@ -99,3 +101,19 @@ def energy_loss(encoded_momenta: Float[Array, "b t 3"], inverse_inertia: Float[A
     """
     energies = dynamics.energy(encoded_momenta, inverse_inertia)
     return jnp.mean(jnp.var(energies, axis=-1))
+
+
+def latent_vector_loss(encoded: Float[Array, "*b 6"], predicted: Float[Array, "*b 6"]) -> Float[Array, ""]:
+    """The baselines' latent term: MSE between encoded and predicted 6-d latents.
+
+    The paper's "MSE loss between the encoder generated latent vectors and the baseline
+    latent vectors" (appendix "Baselines"); the Lie-Poisson model does not use it.
+
+    Args:
+      encoded: ``z = (u, v)`` of the encoded rotations at the predicted steps.
+      predicted: the baseline's free (unprojected) latents at the same steps.
+
+    Returns:
+      Scalar mean over every entry.
+    """
+    return jnp.mean((encoded - predicted) ** 2)

@@ -12,6 +12,16 @@ For a window of ``tau`` frames ``I_0 .. I_{tau-1}``:
 The learned parameters are ``{"encoder", "decoder", "inertia"}``; ``inertia`` holds the
 6 numbers of ``J = spd_from_params(.)`` (the physical tensor, so its eigenvalues can be
 read as principal moments; ``J^-1`` is its inverse).
+
+The same backbone carries the paper's baselines (``ModelSpec.dynamics``, `so3jax.baselines`):
+``"lstm"`` predicts each frame's latent from the encodings of the frames before it
+(teacher-forced in training), ``"neural_ode"`` rolls a learned ODE out from ``z_0``; their
+parameters sit under ``"lstm"`` or ``"neural_ode"`` in place of ``"inertia"``.
+
+``ModelSpec.unpool_with_ground_truth_indices`` is the paper's leaky decoder, an explicit
+opt-in that exists only to measure the leak: every frame, predicted ones included, is
+decoded by max-unpooling with the pooling indices of the encoder applied to the
+ground-truth frame of the same step (PAPER_NOTES.md, "information leak").
 """
 
 import dataclasses
@@ -21,19 +31,23 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from so3jax import dynamics, inertia, so3
+from so3jax import baselines, dynamics, inertia, so3
 from so3jax.losses import (
     LossWeights,
     dynamics_loss,
     energy_loss,
     latent_momentum_loss,
     latent_rotation_loss,
+    latent_vector_loss,
     reconstruction_loss,
 )
 from so3jax.networks import Decoder, DecoderKind, Encoder
 
 Variables = dict[str, Any]
 Windows = Float[Array, "batch tau height width 3"]
+
+# The parameter subtree that holds each dynamics model (the optimiser's "dynamics" group).
+DYNAMICS_PARAMS = {"lie_poisson": "inertia", "lstm": "lstm", "neural_ode": "neural_ode"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +64,9 @@ class ModelSpec:
       conv_impl: `so3jax.layers` convolution implementation (same mathematics).
       pool_impl: `so3jax.layers` max-pool implementation (same mathematics).
       conv_chunk_size: images per chunk of the convolution blocks (0: no chunking).
+      dynamics: ``"lie_poisson"`` (the model), or the baselines ``"lstm"`` and ``"neural_ode"``.
+      unpool_with_ground_truth_indices: the paper's leaky decoder (module docstring);
+        never a default, needs ``decoder_kind="mirror"``.
     """
 
     image_size: int = 28
@@ -60,28 +77,44 @@ class ModelSpec:
     conv_impl: str = "xla"
     pool_impl: str = "xla"
     conv_chunk_size: int = 0
+    dynamics: str = "lie_poisson"
+    unpool_with_ground_truth_indices: bool = False
+
+    def __post_init__(self):
+        if self.dynamics not in DYNAMICS_PARAMS:
+            raise ValueError(f"dynamics must be one of {sorted(DYNAMICS_PARAMS)}, got {self.dynamics!r}")
+        if self.unpool_with_ground_truth_indices and self.decoder_kind != "mirror":
+            raise ValueError(
+                "unpool_with_ground_truth_indices needs decoder_kind='mirror' (it unpools the encoder's pools), "
+                f"got {self.decoder_kind!r}"
+            )
 
 
 class WindowPrediction(NamedTuple):
     """What one forward pass over a batch of windows produces.
 
+    The momentum and inertia fields belong to the Lie-Poisson model and are None for the
+    baselines; ``predicted_latents`` belongs to the baselines and is None for the model.
+
     Attributes:
       encoded_rotations: ``(B, tau, 3, 3)`` ``R_enc_t``.
       reconstructions: ``(B, tau, H, W, 3)`` ``D(E(I_t))``.
-      predicted_rotations: ``(B, tau, 3, 3)`` rollout rotations (``t = 0`` is ``R_enc_0``).
-      predicted_momenta: ``(B, tau, 3)`` rollout ``pi_t``.
+      predicted_rotations: ``(B, tau, 3, 3)`` predicted rotations (``t = 0`` is ``R_enc_0``).
       predictions: ``(B, tau - 1, H, W, 3)`` frames ``t = 1 ..`` decoded from predictions.
+      predicted_momenta: ``(B, tau, 3)`` rollout ``pi_t``.
       encoded_momenta: ``(B, tau - 1, 3)`` ``J Omega(R_enc_t, R_enc_{t+1})``.
       inverse_inertia: ``(3, 3)`` learned ``J^-1``.
+      predicted_latents: ``(B, tau - 1, 6)`` a baseline's free latents for ``t = 1 ..``.
     """
 
     encoded_rotations: jax.Array
     reconstructions: jax.Array
     predicted_rotations: jax.Array
-    predicted_momenta: jax.Array
     predictions: jax.Array
-    encoded_momenta: jax.Array
-    inverse_inertia: jax.Array
+    predicted_momenta: jax.Array | None = None
+    encoded_momenta: jax.Array | None = None
+    inverse_inertia: jax.Array | None = None
+    predicted_latents: jax.Array | None = None
 
 
 def networks(spec: ModelSpec) -> tuple[Encoder, Decoder]:
@@ -101,33 +134,46 @@ def init_variables(spec: ModelSpec, *, key: jax.Array) -> Variables:
       key: PRNG key for the network initialisers.
 
     Returns:
-      Flax variables; ``params["inertia"]`` encodes ``diag(spec.initial_inertia)``.
+      Flax variables; ``params["inertia"]`` encodes ``diag(spec.initial_inertia)`` (the
+      baselines have ``params["lstm"]`` or ``params["neural_ode"]`` instead).
     """
     encoder, decoder = networks(spec)
-    encoder_key, decoder_key = jax.random.split(key)
+    encoder_key, decoder_key, dynamics_key = jax.random.split(key, 3)
     image = jnp.zeros((2, spec.image_size, spec.image_size, 3), jnp.float32)
     encoder_variables = encoder.init(encoder_key, image, train=False)
     decoder_variables = decoder.init(decoder_key, jnp.zeros((2, 6), jnp.float32), train=False)
-    inertia_params = inertia.params_from_spd(jnp.diag(jnp.asarray(spec.initial_inertia, jnp.float32)))
+    if spec.dynamics == "lie_poisson":
+        dynamics_params = inertia.params_from_spd(jnp.diag(jnp.asarray(spec.initial_inertia, jnp.float32)))
+    elif spec.dynamics == "lstm":
+        dynamics_params = baselines.init_lstm(key=dynamics_key)
+    else:
+        dynamics_params = baselines.init_neural_ode(key=dynamics_key)
     return {
         "params": {
             "encoder": encoder_variables["params"],
             "decoder": decoder_variables["params"],
-            "inertia": inertia_params,
+            DYNAMICS_PARAMS[spec.dynamics]: dynamics_params,
         },
         "batch_stats": {"encoder": encoder_variables["batch_stats"], "decoder": decoder_variables["batch_stats"]},
     }
 
 
-def _apply(module, params, batch_stats, inputs, train: bool):
+def _apply(module, params, batch_stats, inputs, train: bool, **kwargs):
     variables = {"params": params, "batch_stats": batch_stats}
     if train:
-        outputs, updates = module.apply(variables, inputs, train=True, mutable=["batch_stats"])
+        outputs, updates = module.apply(variables, inputs, train=True, mutable=["batch_stats"], **kwargs)
         return outputs, updates["batch_stats"]
-    return module.apply(variables, inputs, train=False), batch_stats
+    return module.apply(variables, inputs, train=False, **kwargs), batch_stats
 
 
-def encode(spec: ModelSpec, variables: Variables, images: Float[Array, "n h w 3"], *, train: bool = False):
+def encode(
+    spec: ModelSpec,
+    variables: Variables,
+    images: Float[Array, "n h w 3"],
+    *,
+    train: bool = False,
+    return_pool_masks: bool = False,
+):
     """Images -> rotations ``gram_schmidt(E(I))``.
 
     Args:
@@ -135,16 +181,31 @@ def encode(spec: ModelSpec, variables: Variables, images: Float[Array, "n h w 3"
       variables: Flax variables from `init_variables`.
       images: ``(n, H, W, 3)`` floats in [0, 1].
       train: batch statistics mode.
+      return_pool_masks: also return the encoder's max-pool argmax masks (for the leaky
+        decoder).
 
     Returns:
-      ``((n, 3, 3) rotations, updated encoder batch_stats)``.
+      ``((n, 3, 3) rotations, updated encoder batch_stats)``, or with
+      ``return_pool_masks`` ``(((n, 3, 3) rotations, masks), batch_stats)``.
     """
     encoder, _ = networks(spec)
-    latents, stats = _apply(encoder, variables["params"]["encoder"], variables["batch_stats"]["encoder"], images, train)
-    return so3.gram_schmidt(latents[..., :3], latents[..., 3:]), stats
+    outputs, stats = _apply(
+        encoder, variables["params"]["encoder"], variables["batch_stats"]["encoder"], images, train,
+        return_pool_masks=return_pool_masks,
+    )  # fmt: skip
+    latents, masks = outputs if return_pool_masks else (outputs, None)
+    rotations = so3.gram_schmidt(latents[..., :3], latents[..., 3:])
+    return ((rotations, masks), stats) if return_pool_masks else (rotations, stats)
 
 
-def decode(spec: ModelSpec, variables: Variables, rotations: Float[Array, "n 3 3"], *, train: bool = False):
+def decode(
+    spec: ModelSpec,
+    variables: Variables,
+    rotations: Float[Array, "n 3 3"],
+    *,
+    train: bool = False,
+    pool_masks=None,
+):
     """Rotations -> images, through the 6 numbers of `so3.s2s2_from_rotation` alone.
 
     Args:
@@ -152,14 +213,18 @@ def decode(spec: ModelSpec, variables: Variables, rotations: Float[Array, "n 3 3
       variables: Flax variables.
       rotations: ``(n, 3, 3)``.
       train: batch statistics mode.
+      pool_masks: None, or (leaky decoder only) the encoder's pool masks of the
+        ground-truth frames to unpool the ``n`` frames with.
 
     Returns:
       ``((n, H, W, 3) images, updated decoder batch_stats)``.
     """
     _, decoder = networks(spec)
-    u, v = so3.s2s2_from_rotation(rotations)
-    latents = jnp.concatenate([u, v], axis=-1)
-    return _apply(decoder, variables["params"]["decoder"], variables["batch_stats"]["decoder"], latents, train)
+    latents = baselines.latent_from_rotation(rotations)
+    return _apply(
+        decoder, variables["params"]["decoder"], variables["batch_stats"]["decoder"], latents, train,
+        pool_masks=pool_masks,
+    )  # fmt: skip
 
 
 def inverse_inertia_of(params: Variables) -> Float[Array, "3 3"]:
@@ -199,31 +264,54 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
     if tau < 3:
         raise ValueError(f"windows need at least 3 frames (2 to condition, 1 to predict), got {tau}")
     params = variables["params"]
-    encoded, encoder_stats = encode(spec, variables, windows.reshape(batch * tau, *windows.shape[2:]), train=train)
+    frames = windows.reshape(batch * tau, *windows.shape[2:])
+    leaky = spec.unpool_with_ground_truth_indices
+    if leaky:
+        (encoded, masks), encoder_stats = encode(spec, variables, frames, train=train, return_pool_masks=True)
+    else:
+        encoded, encoder_stats = encode(spec, variables, frames, train=train)
     encoded = encoded.reshape(batch, tau, 3, 3)
-    inertia_tensor = inertia.spd_from_params(params["inertia"])
-    inverse_inertia = jnp.linalg.inv(inertia_tensor)
-    omegas = so3.angular_velocity(encoded[:, :-1], encoded[:, 1:], spec.frame_dt)
-    encoded_momenta = omegas @ inertia_tensor.T
-    start = initial_state(encoded[:, 0], encoded[:, 1], inertia_tensor, spec.frame_dt)
-    rollout = jax.vmap(
-        lambda q, pi: dynamics.rollout(q, pi, inverse_inertia, spec.frame_dt, tau - 1, solver=spec.solver)
-    )
-    states = rollout(start.q, start.pi)
-    predicted = so3.quaternion_to_rotation(states.q)
+    fields = {}
+    if spec.dynamics == "lie_poisson":
+        inertia_tensor = inertia.spd_from_params(params["inertia"])
+        inverse_inertia = jnp.linalg.inv(inertia_tensor)
+        omegas = so3.angular_velocity(encoded[:, :-1], encoded[:, 1:], spec.frame_dt)
+        start = initial_state(encoded[:, 0], encoded[:, 1], inertia_tensor, spec.frame_dt)
+        rollout = jax.vmap(
+            lambda q, pi: dynamics.rollout(q, pi, inverse_inertia, spec.frame_dt, tau - 1, solver=spec.solver)
+        )
+        states = rollout(start.q, start.pi)
+        predicted = so3.quaternion_to_rotation(states.q)
+        fields = dict(
+            predicted_momenta=states.pi, encoded_momenta=omegas @ inertia_tensor.T, inverse_inertia=inverse_inertia
+        )
+    else:
+        latents = baselines.latent_from_rotation(encoded)
+        if spec.dynamics == "lstm":
+            free = jax.vmap(lambda z: baselines.lstm_teacher_forced(params["lstm"], z[:-1]))(latents)
+        else:
+            free = jax.vmap(lambda z: baselines.neural_ode_rollout(params["neural_ode"], z[0], tau - 1)[1:])(latents)
+        predicted = jnp.concatenate([encoded[:, :1], baselines.rotation_from_latent(free)], axis=1)
+        fields = dict(predicted_latents=free)
     # One decoder call for reconstructions and predictions: one set of batch statistics.
     to_decode = jnp.concatenate([encoded.reshape(-1, 3, 3), predicted[:, 1:].reshape(-1, 3, 3)], axis=0)
-    decoded, decoder_stats = decode(spec, variables, to_decode, train=train)
+    decode_masks = None
+    if leaky:
+        # The leak: predicted frame t is unpooled with the indices of ground-truth frame t.
+        def with_predicted_steps(mask):
+            steps = mask.reshape(batch, tau, *mask.shape[1:])[:, 1:].reshape(-1, *mask.shape[1:])
+            return jnp.concatenate([mask, steps], axis=0)
+
+        decode_masks = jax.tree.map(with_predicted_steps, masks)
+    decoded, decoder_stats = decode(spec, variables, to_decode, train=train, pool_masks=decode_masks)
     reconstructions = decoded[: batch * tau].reshape(windows.shape)
     predictions = decoded[batch * tau :].reshape(batch, tau - 1, *windows.shape[2:])
     prediction = WindowPrediction(
         encoded_rotations=encoded,
         reconstructions=reconstructions,
         predicted_rotations=predicted,
-        predicted_momenta=states.pi,
         predictions=predictions,
-        encoded_momenta=encoded_momenta,
-        inverse_inertia=inverse_inertia,
+        **fields,
     )
     return prediction, {"encoder": encoder_stats, "decoder": decoder_stats}
 
@@ -236,20 +324,33 @@ def loss_terms(windows: Windows, prediction: WindowPrediction) -> dict[str, jax.
       prediction: the forward pass.
 
     Returns:
-      ``{"ae", "dyn", "latent_rotation", "latent_momentum", "energy"}`` scalars.
+      ``{"ae", "dyn", "latent_rotation", "latent_momentum", "energy", "latent_vector"}``
+      scalars. The model's latent terms are the first three latent ones; a baseline's
+      latent term is ``latent_vector`` (the paper's MSE between encoded and predicted
+      6-d latents). Terms that do not apply to a model are exactly 0.
     """
-    return {
+    zero = jnp.zeros((), windows.dtype)
+    terms = {
         "ae": reconstruction_loss(windows, prediction.reconstructions),
         "dyn": dynamics_loss(windows[:, 1:], prediction.predictions),
-        "latent_rotation": latent_rotation_loss(
-            prediction.encoded_rotations[:, 1:], prediction.predicted_rotations[:, 1:]
-        ),
-        # Encoded momenta exist for t = 0 .. tau-2; t = 0 is the rollout's own start.
-        "latent_momentum": latent_momentum_loss(
-            prediction.encoded_momenta[:, 1:], prediction.predicted_momenta[:, 1:-1]
-        ),
-        "energy": energy_loss(prediction.encoded_momenta, prediction.inverse_inertia),
+        "latent_rotation": zero,
+        "latent_momentum": zero,
+        "energy": zero,
+        "latent_vector": zero,
     }
+    if prediction.predicted_latents is not None:
+        encoded_latents = baselines.latent_from_rotation(prediction.encoded_rotations[:, 1:])
+        terms["latent_vector"] = latent_vector_loss(encoded_latents, prediction.predicted_latents)
+        return terms
+    terms["latent_rotation"] = latent_rotation_loss(
+        prediction.encoded_rotations[:, 1:], prediction.predicted_rotations[:, 1:]
+    )
+    # Encoded momenta exist for t = 0 .. tau-2; t = 0 is the rollout's own start.
+    terms["latent_momentum"] = latent_momentum_loss(
+        prediction.encoded_momenta[:, 1:], prediction.predicted_momenta[:, 1:-1]
+    )
+    terms["energy"] = energy_loss(prediction.encoded_momenta, prediction.inverse_inertia)
+    return terms
 
 
 def total_loss(terms: dict[str, jax.Array], weights: LossWeights) -> jax.Array:

@@ -7,8 +7,11 @@ Decoder: the 6 numbers of `so3jax.so3.s2s2_from_rotation` -> image in [0, 1]. It
 rotation and nothing else: the paper's public decoder max-unpools with the pooling indices
 of the encoder applied to the ground-truth frame it is predicting (PAPER_NOTES.md,
 "information leak"). Here the unpooling is a nearest-neighbour upsampling, so a predicted
-frame is a function of its predicted rotation alone. (The leaky variant, for the table
-that measures the leak, is a separate opt-in of the evaluation issue.)
+frame is a function of its predicted rotation alone. The leaky variant exists only to
+measure how much of the paper's figures that leak explains: ``Encoder(...,
+return_pool_masks=True)`` returns the one-hot argmax masks of its two max-pools and
+``Decoder(..., pool_masks=masks)`` max-unpools with them (mirror decoder only);
+`so3jax.model` opts in with ``ModelSpec.unpool_with_ground_truth_indices``.
 
 Shapes at 28 x 28 (valid 3x3 convolutions): 28 -> 26 -> 24 -> pool 12 -> 10 -> 8 -> pool 4,
 flatten 32 * 4 * 4 = 512. Any ``H = W`` with ``H % 4 == 0`` works (32 -> 5 x 5, 64 -> 13 x 13);
@@ -23,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from so3jax.layers import Conv3x3, ConvImpl, MaxPool2x2, PoolImpl
+from so3jax.layers import Conv3x3, ConvImpl, MaxPool2x2, PoolImpl, max_pool_argmax_mask
 
 Images = Float[Array, "batch height width 3"]
 Latents = Float[Array, "batch 6"]
@@ -58,32 +61,43 @@ def _upsample_nearest_2x(x: jax.Array) -> jax.Array:
 
 
 class _EncoderBlock(nn.Module):
-    """conv, ELU, conv, ELU, max-pool: per-example, so it may run in chunks (`_per_example`)."""
+    """conv, ELU, conv, ELU, max-pool: per-example, so it may run in chunks (`_per_example`).
+
+    With ``with_mask`` it also returns the pool's one-hot argmax mask (no gradient).
+    """
 
     features: int
     conv_impl: ConvImpl
     pool_impl: PoolImpl
+    with_mask: bool = False
 
     @nn.compact
     def __call__(self, carry, x):
         x = nn.elu(Conv3x3(self.features, "VALID", impl=self.conv_impl)(x))
         x = nn.elu(Conv3x3(self.features, "VALID", impl=self.conv_impl)(x))
-        return carry, MaxPool2x2(impl=self.pool_impl)(x)
+        pooled = MaxPool2x2(impl=self.pool_impl)(x)
+        if self.with_mask:
+            return carry, (pooled, jax.lax.stop_gradient(max_pool_argmax_mask(x)))
+        return carry, pooled
 
 
 class _MirrorDecoderBlock(nn.Module):
     """upsample, ELU, FULL conv, ELU, FULL conv: the mirror of `_EncoderBlock`, per-example.
 
     A stride-1 VALID transposed 3x3 convolution is a VALID convolution of the input
-    padded by 2 ("FULL"): same function class, faster gradients on CPU.
+    padded by 2 ("FULL"): same function class, faster gradients on CPU. Given
+    ``(x, mask)`` instead of ``x`` it max-unpools: the upsampled values are kept only at
+    the mask's argmax positions (the paper's public decoder, PAPER_NOTES.md).
     """
 
     features: tuple[int, int]
     conv_impl: ConvImpl
 
     @nn.compact
-    def __call__(self, carry, x):
-        x = nn.elu(_upsample_nearest_2x(x))
+    def __call__(self, carry, inputs):
+        x, mask = inputs if isinstance(inputs, tuple) else (inputs, None)
+        x = _upsample_nearest_2x(x)
+        x = nn.elu(x if mask is None else x * mask)
         x = nn.elu(Conv3x3(self.features[0], "FULL", impl=self.conv_impl)(x))
         return carry, Conv3x3(self.features[1], "FULL", impl=self.conv_impl)(x)
 
@@ -97,14 +111,18 @@ def _per_example(block: type[nn.Module], x: jax.Array, chunk_size: int, name: st
     The parameters are broadcast to every chunk (`nn.scan`), so both paths have the same
     parameter tree. The last chunk is padded with zeros, which are dropped afterwards.
     """
-    count = x.shape[0]
+    count = jax.tree.leaves(x)[0].shape[0]
     if chunk_size <= 0 or count <= chunk_size:
         return block(name=name, **fields)(None, x)[1]
     num_chunks = -(-count // chunk_size)
-    padded = jnp.concatenate([x, jnp.zeros((num_chunks * chunk_size - count, *x.shape[1:]), x.dtype)])
+
+    def to_chunks(leaf):
+        padded = jnp.concatenate([leaf, jnp.zeros((num_chunks * chunk_size - count, *leaf.shape[1:]), leaf.dtype)])
+        return padded.reshape(num_chunks, chunk_size, *leaf.shape[1:])
+
     scanned = nn.scan(block, variable_broadcast="params", split_rngs={"params": False}, length=num_chunks)
-    _, outputs = scanned(name=name, **fields)(None, padded.reshape(num_chunks, chunk_size, *x.shape[1:]))
-    return outputs.reshape(num_chunks * chunk_size, *outputs.shape[2:])[:count]
+    _, outputs = scanned(name=name, **fields)(None, jax.tree.map(to_chunks, x))
+    return jax.tree.map(lambda leaf: leaf.reshape(num_chunks * chunk_size, *leaf.shape[2:])[:count], outputs)
 
 
 class Encoder(nn.Module):
@@ -123,27 +141,34 @@ class Encoder(nn.Module):
     chunk_size: int = 0
 
     @nn.compact
-    def __call__(self, images: Images, *, train: bool) -> Latents:
+    def __call__(self, images: Images, *, train: bool, return_pool_masks: bool = False):
         """Encodes a batch of images.
 
         Args:
           images: ``(B, H, W, 3)`` float images in [0, 1].
           train: use batch statistics (and update the running ones) when True.
+          return_pool_masks: also return the argmax masks of the two max-pools.
 
         Returns:
-          ``(B, 6)``: the unnormalised ``(u, v)`` of each image.
+          ``(B, 6)``: the unnormalised ``(u, v)`` of each image; with
+          ``return_pool_masks`` the pair ``(latents, (mask_0, mask_1))``, masks of the
+          pre-pool shapes (``(B, 24, 24, 16)`` and ``(B, 8, 8, 32)`` at 28 x 28).
         """
-        x = images
+        x, masks = images, []
         for index, features in enumerate((16, 32)):
             x = _per_example(
                 _EncoderBlock, x, self.chunk_size, f"block_{index}",
-                features=features, conv_impl=self.conv_impl, pool_impl=self.pool_impl,
+                features=features, conv_impl=self.conv_impl, pool_impl=self.pool_impl, with_mask=return_pool_masks,
             )  # fmt: skip
+            if return_pool_masks:
+                x, mask = x
+                masks.append(mask)
             x = _batch_norm(train)(x)
         x = x.reshape(x.shape[0], -1)
         x = _batch_norm(train)(nn.elu(nn.Dense(120)(x)))
         x = nn.elu(nn.Dense(84)(x))
-        return nn.Dense(6)(x)
+        latents = nn.Dense(6)(x)
+        return (latents, tuple(masks)) if return_pool_masks else latents
 
 
 class Decoder(nn.Module):
@@ -164,16 +189,21 @@ class Decoder(nn.Module):
     chunk_size: int = 0
 
     @nn.compact
-    def __call__(self, latents: Latents, *, train: bool) -> Images:
+    def __call__(self, latents: Latents, *, train: bool, pool_masks=None) -> Images:
         """Decodes a batch of latent vectors.
 
         Args:
           latents: ``(B, 6)``, the first two columns of each rotation.
           train: use batch statistics (and update the running ones) when True.
+          pool_masks: None (decode from the latent alone), or the encoder's
+            ``(mask_0, mask_1)`` of some images to max-unpool with (the paper's leaky
+            decoder; mirror kind only).
 
         Returns:
           ``(B, image_size, image_size, 3)`` images in [0, 1].
         """
+        if pool_masks is not None and self.kind != "mirror":
+            raise ValueError(f"max-unpooling with pool masks needs the 'mirror' decoder, got kind {self.kind!r}")
 
         def conv(features, padding):
             return Conv3x3(features, padding, impl=self.conv_impl)
@@ -185,9 +215,12 @@ class Decoder(nn.Module):
             x = nn.Dense(32 * side * side)(x).reshape(-1, side, side, 32)
             x = _batch_norm(train)(x)
             block = dict(conv_impl=self.conv_impl)
-            x = _per_example(_MirrorDecoderBlock, x, self.chunk_size, "block_0", features=(32, 16), **block)
+            # The mirror of the encoder: block_0 unpools the encoder's second pool, block_1 its first.
+            inputs = x if pool_masks is None else (x, pool_masks[1])
+            x = _per_example(_MirrorDecoderBlock, inputs, self.chunk_size, "block_0", features=(32, 16), **block)
             x = _batch_norm(train)(x)
-            x = _per_example(_MirrorDecoderBlock, x, self.chunk_size, "block_1", features=(16, 3), **block)
+            inputs = x if pool_masks is None else (x, pool_masks[0])
+            x = _per_example(_MirrorDecoderBlock, inputs, self.chunk_size, "block_1", features=(16, 3), **block)
         elif self.kind == "upsample":
             side = self.image_size // 4
             if side * 4 != self.image_size:

@@ -55,6 +55,7 @@ class LoopSpec:
 
 _CHOICES = {
     "model.decoder_kind": ("mirror", "upsample"),
+    "model.dynamics": ("lie_poisson", "lstm", "neural_ode"),
     "model.time_unit": ("seconds", "frames"),
     "model.solver": ("rk4", "tsit5", "dopri5"),
     "model.conv_impl": ("auto", "xla", "matmul_vjp"),
@@ -63,7 +64,7 @@ _CHOICES = {
 }
 _POSITIVE = (
     "training.batch_size", "training.log_every", "training.eval_every", "training.checkpoint_every",
-    "training.keep_checkpoints", "optimizer.learning_rate_networks", "optimizer.learning_rate_inertia",
+    "training.keep_checkpoints", "optimizer.learning_rate_networks", "optimizer.learning_rate_dynamics",
 )  # fmt: skip
 _NON_NEGATIVE = (
     "training.val_windows",
@@ -108,6 +109,11 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError(
             f"config.model.initial_inertia must be 3 positive principal moments, got {config.model.initial_inertia!r}"
         )
+    if config.model.unpool_with_ground_truth_indices and config.model.decoder_kind != "mirror":
+        raise ValueError(
+            "config.model.unpool_with_ground_truth_indices needs config.model.decoder_kind='mirror', "
+            f"got {config.model.decoder_kind!r}"
+        )
     fractions = (config.dataset.test_fraction, config.dataset.val_fraction)
     if not (0 <= fractions[0] < 1 and 0 <= fractions[1] < 1 and sum(fractions) < 1):
         raise ValueError(
@@ -134,6 +140,8 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         frame_dt=float(dataset.metadata["dt"]) if time_unit == "seconds" else 1.0,
         solver=config.model.solver,
         initial_inertia=tuple(float(x) for x in config.model.initial_inertia),
+        dynamics=config.model.dynamics,
+        unpool_with_ground_truth_indices=bool(config.model.unpool_with_ground_truth_indices),
     )
 
 
@@ -144,7 +152,7 @@ def recipe_from_config(config: ml_collections.ConfigDict, total_steps: int) -> t
         ae_warmup_steps=int(config.recipe.ae_warmup_steps),
         dynamics_ramp_steps=int(config.recipe.dynamics_ramp_steps),
         learning_rate_networks=float(config.optimizer.learning_rate_networks),
-        learning_rate_inertia=float(config.optimizer.learning_rate_inertia),
+        learning_rate_dynamics=float(config.optimizer.learning_rate_dynamics),
         lr_schedule=config.optimizer.lr_schedule,
         lr_warmup_steps=int(config.optimizer.lr_warmup_steps),
         total_steps=total_steps,
@@ -286,8 +294,11 @@ def _train(
                     name: float(np.mean([m[name] for m in host])) for name in host[0] if np.ndim(host[0][name]) == 0
                 }
                 summary["max_encoded_rad_per_frame"] = float(np.max([m["max_encoded_rad_per_frame"] for m in host]))
+                if "normalised_moments" in host[-1]:
+                    summary.update(
+                        inverse_inertia=host[-1]["inverse_inertia"], normalised_moments=host[-1]["normalised_moments"]
+                    )
                 summary.update(
-                    inverse_inertia=host[-1]["inverse_inertia"], normalised_moments=host[-1]["normalised_moments"],
                     true_normalised_moments=true_moments, true_rad_per_frame=true_speed,
                     steps_per_second=(done - last_logged) / elapsed,
                     images_per_second=(done - last_logged) * loop.batch_size * loop.seq_len / elapsed,

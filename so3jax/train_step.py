@@ -19,7 +19,7 @@ import optax
 from so3jax import inertia, model, so3
 from so3jax.losses import LossWeights
 
-LOSS_TERMS = ("ae", "dyn", "latent_rotation", "latent_momentum", "energy")
+LOSS_TERMS = ("ae", "dyn", "latent_rotation", "latent_momentum", "energy", "latent_vector")
 # Bit i of the non-finite mask is LOSS_TERMS[i]; then the weighted total, then the gradient.
 TOTAL_BIT = len(LOSS_TERMS)
 GRADIENT_BIT = len(LOSS_TERMS) + 1
@@ -35,7 +35,8 @@ class Recipe:
       dynamics_ramp_steps: after the warm-up, steps over which the other terms ramp
         linearly from 0 to their full weight.
       learning_rate_networks: peak Adam learning rate of encoder and decoder.
-      learning_rate_inertia: peak Adam learning rate of the inertia parameters.
+      learning_rate_dynamics: peak Adam learning rate of the dynamics parameters (the
+        inertia, or a baseline's network; the paper's ``learning_rate_dyn``).
       lr_schedule: ``"constant"`` or ``"cosine"`` (to 0 at ``total_steps``).
       lr_warmup_steps: linear learning-rate warm-up steps.
       total_steps: length of the run (for the cosine schedule).
@@ -45,7 +46,7 @@ class Recipe:
     ae_warmup_steps: int = 0
     dynamics_ramp_steps: int = 0
     learning_rate_networks: float = 1e-3
-    learning_rate_inertia: float = 1e-3
+    learning_rate_dynamics: float = 1e-3
     lr_schedule: str = "constant"
     lr_warmup_steps: int = 0
     total_steps: int = 1
@@ -86,19 +87,21 @@ def _schedule(peak: float, recipe: Recipe) -> optax.Schedule:
 
 
 def make_optimizer(recipe: Recipe) -> optax.GradientTransformation:
-    """Adam with one learning rate for the networks and one for the inertia.
+    """Adam with one learning rate for the encoder and decoder, one for the dynamics.
 
     Args:
       recipe: learning rates and schedule.
 
     Returns:
-      An `optax.multi_transform` over the top-level keys of the parameter tree.
+      An `optax.multi_transform` over the top-level keys of the parameter tree; the
+      dynamics group is whichever of `so3jax.model.DYNAMICS_PARAMS` the tree holds.
     """
-    labels = lambda params: {key: ("inertia" if key == "inertia" else "networks") for key in params}  # noqa: E731
+    dynamics_keys = set(model.DYNAMICS_PARAMS.values())
+    labels = lambda params: {key: ("dynamics" if key in dynamics_keys else "networks") for key in params}  # noqa: E731
     return optax.multi_transform(
         {
             "networks": optax.adam(_schedule(recipe.learning_rate_networks, recipe)),
-            "inertia": optax.adam(_schedule(recipe.learning_rate_inertia, recipe)),
+            "dynamics": optax.adam(_schedule(recipe.learning_rate_dynamics, recipe)),
         },
         labels,
     )
@@ -112,6 +115,7 @@ def loss_weights_at(step: jax.Array, recipe: Recipe) -> LossWeights:
     return LossWeights(
         ae=full.ae, dyn=full.dyn * ramp, latent_rotation=full.latent_rotation * ramp,
         latent_momentum=full.latent_momentum * ramp, energy=full.energy * ramp,
+        latent_vector=full.latent_vector * ramp,
     )  # fmt: skip
 
 
@@ -128,21 +132,22 @@ def init_train_state(spec: model.ModelSpec, optimizer: optax.GradientTransformat
     )
 
 
-def diagnostics(prediction: model.WindowPrediction, frame_dt: float) -> dict[str, jax.Array]:
+def diagnostics(prediction: model.WindowPrediction) -> dict[str, jax.Array]:
     """Quantities that show the known failure modes (static latent, incoherent encodings).
 
     Returns:
-      ``encoded_rad_per_frame`` (mean angle between consecutive encodings),
-      ``max_encoded_rad_per_frame``, the learned ``inverse_inertia`` and the
-      ``normalised_moments`` of ``J`` (sorted eigenvalues over their sum).
+      ``encoded_rad_per_frame`` (mean angle between consecutive encodings) and
+      ``max_encoded_rad_per_frame``; for the Lie-Poisson model also the learned
+      ``inverse_inertia`` and the ``normalised_moments`` of ``J`` (sorted eigenvalues
+      over their sum).
     """
-    speeds = jnp.linalg.norm(prediction.encoded_momenta @ prediction.inverse_inertia.T, axis=-1) * frame_dt
-    return {
-        "encoded_rad_per_frame": jnp.mean(speeds),
-        "max_encoded_rad_per_frame": jnp.max(speeds),
-        "inverse_inertia": prediction.inverse_inertia,
-        "normalised_moments": inertia.normalised_principal_moments(jnp.linalg.inv(prediction.inverse_inertia)),
-    }
+    encoded = prediction.encoded_rotations
+    speeds = so3.rotation_angle(jnp.swapaxes(encoded[:, :-1], -1, -2) @ encoded[:, 1:])
+    values = {"encoded_rad_per_frame": jnp.mean(speeds), "max_encoded_rad_per_frame": jnp.max(speeds)}
+    if prediction.inverse_inertia is not None:
+        values["inverse_inertia"] = prediction.inverse_inertia
+        values["normalised_moments"] = inertia.normalised_principal_moments(jnp.linalg.inv(prediction.inverse_inertia))
+    return values
 
 
 def make_train_step(spec: model.ModelSpec, optimizer: optax.GradientTransformation, recipe: Recipe):
@@ -190,7 +195,7 @@ def make_train_step(spec: model.ModelSpec, optimizer: optax.GradientTransformati
             first_nonfinite_step=jnp.where(first_bad, state.step, state.first_nonfinite_step),
             nonfinite_mask=jnp.where(first_bad, mask.astype(jnp.int32), state.nonfinite_mask),
         )
-        metrics = {"total": total, "grad_norm": grad_norm, **terms, **diagnostics(prediction, spec.frame_dt)}
+        metrics = {"total": total, "grad_norm": grad_norm, **terms, **diagnostics(prediction)}
         metrics.update({f"weight_{name}": getattr(weights, name) for name in LOSS_TERMS})
         return new_state, metrics
 

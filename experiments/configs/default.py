@@ -48,6 +48,13 @@ def get_config() -> ml_collections.ConfigDict:
     # CPU, where it keeps activations in cache, and no chunking elsewhere; 0: none.
     config.model.conv_chunk_size = -1
     config.model.initial_inertia = (1.0, 1.0, 1.0)  # J at initialisation: isotropic
+    # "lie_poisson" (the model) or the paper's baselines "lstm" and "neural_ode"
+    # (so3jax/baselines.py; configs lstm.py and neural_ode.py).
+    config.model.dynamics = "lie_poisson"
+    # The paper's leaky decoder: unpools every frame, predicted ones included, with the
+    # encoder's pooling indices of the ground-truth frame. Only to measure the leak
+    # (configs/leaky_decoder.py); never a default.
+    config.model.unpool_with_ground_truth_indices = False
 
     config.loss_weights = ml_collections.ConfigDict()
     config.loss_weights.ae = 1.0
@@ -55,6 +62,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.loss_weights.latent_rotation = 1.0
     config.loss_weights.latent_momentum = 1.0
     config.loss_weights.energy = 0.1
+    config.loss_weights.latent_vector = 1.0  # the baselines' latent MSE (unused by the model)
 
     config.recipe = ml_collections.ConfigDict()
     config.recipe.ae_warmup_steps = 0  # the paper trains every term from the start
@@ -62,7 +70,7 @@ def get_config() -> ml_collections.ConfigDict:
 
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3
-    config.optimizer.learning_rate_inertia = 1e-3
+    config.optimizer.learning_rate_dynamics = 1e-3  # the paper's learning_rate_dyn
     config.optimizer.lr_schedule = "constant"
     config.optimizer.lr_warmup_steps = 0
 
@@ -76,6 +84,13 @@ def get_config() -> ml_collections.ConfigDict:
     config.training.checkpoint_every = 1000
     config.training.keep_checkpoints = 3
     config.training.val_windows = 1024
+
+    # experiments.evaluate: every method is scored on the same frames, first_scored_frame ..
+    # first_scored_frame + horizon - 1 of each trajectory, conditioned on the frames just
+    # before them (2 for the model, 9 for the LSTM, 1 for the Neural ODE, as the paper).
+    config.eval = ml_collections.ConfigDict()
+    config.eval.first_scored_frame = 9
+    config.eval.horizon = 30
 
     config.distributed = ml_collections.ConfigDict()
     # Multi-host: every host runs the same command with these set (or with the

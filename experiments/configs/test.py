@@ -24,4 +24,5 @@ def get_config():
     config.training.eval_every = 4
     config.training.checkpoint_every = 4
     config.training.val_windows = 8
+    config.eval.horizon = 3  # frames 9 .. 11 of the 12
     return config

@@ -1,0 +1,34 @@
+"""Shared by the method configs (lstm.py, neural_ode.py, no_dyn.py, leaky_decoder.py).
+
+Each method config takes the name of a dataset config after a colon and changes only
+what makes the method, so every row of a table shares its data, backbone and budget:
+
+    python -m experiments.run --config=experiments/configs/lstm.py:nu_cube --workdir=runs/nu_cube_lstm
+"""
+
+import importlib
+
+import ml_collections
+
+BASE_CONFIGS = (
+    "default",
+    "uniform_cube",
+    "uniform_prism",
+    "nu_cube",
+    "nu_prism",
+    "quickstart",
+    "uniform_prism_cpu",
+    "test",
+)
+
+
+def base_config(name: str) -> ml_collections.ConfigDict:
+    """The config of ``experiments/configs/<name>.py``.
+
+    Raises:
+      ValueError: ``name`` is not one of `BASE_CONFIGS`.
+    """
+    name = name or "uniform_cube"
+    if name not in BASE_CONFIGS:
+        raise ValueError(f"the config after ':' must be one of {BASE_CONFIGS}, got {name!r}")
+    return importlib.import_module(f"experiments.configs.{name}").get_config()

@@ -1,0 +1,49 @@
+"""Evaluates a trained run: ``python -m experiments.evaluate --workdir=DIR``.
+
+    python -m experiments.evaluate --workdir=runs/prism_cpu/model [--checkpoint=best]
+
+Scores the train and test splits with the paper's 30-step rollout protocol (the frames
+are in so3jax/evaluate.py's docstring), writes ``DIR/eval.json`` and ``DIR/figures/``
+(image strips, a rollout GIF, the latent on S2 x S2, per-step error curves, loss curves,
+and for the model the inertia, momentum and energy plots) and prints a summary.
+``python -m experiments.table --workdirs DIR...`` turns eval.json files into the tables.
+"""
+
+import os
+
+# The same XLA CPU flag as experiments.run (BUILD_NOTES.md, "speed").
+if not os.environ.get("SO3JAX_NO_YNN") and "ynn_fusion_type" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type=dot").strip()
+
+from absl import app, flags, logging  # noqa: E402
+
+from so3jax import report  # noqa: E402
+
+_WORKDIR = flags.DEFINE_string("workdir", None, "A run directory written by experiments.run.", required=True)
+_CHECKPOINT = flags.DEFINE_enum("checkpoint", "latest", ["latest", "best"], "Which checkpoint to evaluate.")
+
+
+def main(argv):
+    del argv
+    logging.set_verbosity(logging.WARNING)
+    try:
+        result = report.evaluate_workdir(_WORKDIR.value, checkpoint=_CHECKPOINT.value)
+    except (FileNotFoundError, ValueError) as error:
+        raise app.UsageError(str(error)) from None
+    print(f"{result['method']['label']} at step {result['checkpoint']['step']} ({result['checkpoint']['which']})")
+    for split, rows in result["pixel_mse"].items():
+        cells = ", ".join(f"{name} {row['mean']:.2f} +- {row['std']:.2f}" for name, row in rows.items())
+        print(f"  {split} pixel MSE x1e3 over frames {result['protocol']['scored_frames']}: {cells}")
+    latent = result["latent"]
+    print(f"  latent speed {latent['encoded_rad_per_frame']:.4f} rad/frame (truth {latent['true_rad_per_frame']:.4f})")
+    if "inertia" in latent:
+        learned = ", ".join(f"{x:.3f}" for x in latent["inertia"]["learned_normalised_moments"])
+        true = ", ".join(f"{x:.3f}" for x in latent["inertia"]["true_normalised_moments"])
+        print(f"  normalised moments {learned} (truth {true})")
+    print(
+        f"  wrote {os.path.join(_WORKDIR.value, report.EVAL_FILE)} and {os.path.join(_WORKDIR.value, report.FIGURES_DIR)}/"
+    )
+
+
+if __name__ == "__main__":
+    app.run(main)

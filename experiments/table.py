@@ -1,0 +1,181 @@
+"""Prints the paper's tables as Markdown from eval.json files.
+
+    python -m experiments.table --workdirs runs/prism_cpu/model runs/prism_cpu/lstm ...
+
+Table 1 (the paper's "pixel MSE over a 30 step unroll", x 1e3, mean +- std over
+trajectories) groups runs by dataset, with the reference rows of each dataset ("repeat
+last frame", "mean training image", and the autoencoder's own reconstruction as a floor)
+and each run's budget. The ablation table sets each model run beside its run without
+L_dyn. A per-horizon table shows the test error at a few horizons, and the latent table
+the learned inertia and latent speed. Rows that use the paper's leaky decoder are marked
+with a dagger: their frames are unpooled with the ground truth's pooling indices, so they
+are not predictions.
+"""
+
+import json
+import pathlib
+
+from absl import app, flags
+
+_WORKDIRS = flags.DEFINE_list("workdirs", None, "Run directories that hold an eval.json.", required=True)
+flags.DEFINE_alias("w", "workdirs")
+
+REFERENCE_ROWS = {
+    "repeat_last_frame": "repeat last conditioning frame (reference)",
+    "mean_training_image": "mean training image (reference)",
+    "autoencoder": "autoencoder D(E(I_t)) of the true frame (floor, not a prediction)",
+}
+HORIZONS = (1, 5, 10, 20, 30)
+LEAK_MARK = " †"
+LEAK_NOTE = (
+    "† leaky decoder: predicted frames are max-unpooled with the encoder's pooling indices of the ground-truth "
+    "frame (the paper's public code); not a prediction from the latent alone."
+)
+
+
+def load(workdir: str) -> dict:
+    """The eval.json of a workdir, with its path kept for error messages."""
+    path = pathlib.Path(workdir) / "eval.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: run `python -m experiments.evaluate --workdir={workdir}` first")
+    result = json.loads(path.read_text())
+    result["workdir"] = workdir
+    return result
+
+
+def cell(row: dict | None) -> str:
+    """``mean ± std`` of a summarised row, or a dash."""
+    return "–" if row is None else f"{row['mean']:.2f} ± {row['std']:.2f}"
+
+
+def label(result: dict) -> str:
+    """The run's method label, with the leak mark when it applies."""
+    return result["method"]["label"] + (LEAK_MARK if result["method"]["leaky_decoder"] else "")
+
+
+def budget(result: dict) -> str:
+    """Steps, batch x window and minutes of a run."""
+    b = result["budget"]
+    return f"{b['train_steps']} steps, {b['batch_size']}x{b['seq_len']} frames, {b['train_minutes']:.0f} min"
+
+
+def dataset_name(result: dict) -> str:
+    """The dataset's preset and size."""
+    d = result["dataset"]
+    return f"{d['preset']} ({d['num_trajectories']} traj.)"
+
+
+def _rows(results: list[dict]) -> list[str]:
+    lines = []
+    by_dataset: dict[str, list[dict]] = {}
+    for result in results:
+        by_dataset.setdefault(dataset_name(result), []).append(result)
+    for name, group in by_dataset.items():
+        for result in group:
+            mse = result["pixel_mse"]
+            lines.append(
+                f"| {name} | {label(result)} | {cell(mse.get('train', {}).get('prediction'))} | "
+                f"{cell(mse['test']['prediction'])} | {result['method']['dynamics_parameter_count']} | "
+                f"{result['method']['conditioning_frames']} | {budget(result)} | `{result['workdir']}` |"
+            )
+        reference = group[0]["pixel_mse"]
+        for key, text in REFERENCE_ROWS.items():
+            train_row = reference.get("train", {}).get(key)
+            lines.append(f"| {name} | {text} | {cell(train_row)} | {cell(reference['test'][key])} | – | – | – | |")
+    return lines
+
+
+def table_1(results: list[dict]) -> str:
+    """Pixel MSE of every run, with the reference rows of each dataset."""
+    header = [
+        "| Dataset | Method | Train | Test | Dynamics params | Conditioning frames | Budget | Workdir |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    return "\n".join(header + _rows(results))
+
+
+def ablation_table(results: list[dict]) -> str:
+    """The Lie-Poisson runs with and without L_dyn (leak-free runs only)."""
+    chosen = [r for r in results if r["method"]["dynamics"] == "lie_poisson" and not r["method"]["leaky_decoder"]]
+    header = ["| Dataset | Method | Train | Test | Budget |", "|---|---|---|---|---|"]
+    lines = [
+        f"| {dataset_name(r)} | {label(r)} | {cell(r['pixel_mse'].get('train', {}).get('prediction'))} | "
+        f"{cell(r['pixel_mse']['test']['prediction'])} | {budget(r)} |"
+        for r in sorted(chosen, key=lambda r: (dataset_name(r), r["method"]["without_dynamics_loss"]))
+    ]
+    return "\n".join(header + lines)
+
+
+def horizon_table(results: list[dict]) -> str:
+    """Test pixel MSE (x 1e3) at a few horizons, after each dataset's reference rows."""
+    horizons = [h for h in HORIZONS if h <= results[0]["protocol"]["horizon"]]
+    header = [
+        "| Dataset | Method | " + " | ".join(f"step {h}" for h in horizons) + " |",
+        "|---|---|" + "---|" * len(horizons),
+    ]
+
+    def line(name, text, row):
+        return f"| {name} | {text} | " + " | ".join(f"{row['per_step_mean'][h - 1]:.2f}" for h in horizons) + " |"
+
+    lines, seen = [], set()
+    for result in results:
+        name = dataset_name(result)
+        lines.append(line(name, label(result), result["pixel_mse"]["test"]["prediction"]))
+    for result in results:
+        name = dataset_name(result)
+        if name not in seen:
+            seen.add(name)
+            for key in ("repeat_last_frame", "mean_training_image"):
+                lines.append(line(name, REFERENCE_ROWS[key], result["pixel_mse"]["test"][key]))
+    return "\n".join(header + lines)
+
+
+def latent_table(results: list[dict]) -> str:
+    """Learned vs true normalised moments and the latent speed of each run (test split)."""
+    header = [
+        "| Dataset | Method | Normalised moments (learned) | (true) | Max rel. error | Axis angles (deg) "
+        "| Latent rad/frame (true) | Frame-alignment residual (rad) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    lines = []
+    for r in results:
+        latent = r["latent"]
+        inertia = latent.get("inertia")
+
+        def numbers(values):
+            return ", ".join(f"{v:.3f}" for v in values)
+
+        moments = ("–", "–", "–", "–")
+        if inertia:
+            moments = (
+                numbers(inertia["learned_normalised_moments"]), numbers(inertia["true_normalised_moments"]),
+                f"{inertia['max_relative_error']:.0%}", ", ".join(f"{a:.0f}" for a in inertia["axis_angles_deg"]),
+            )  # fmt: skip
+        lines.append(
+            f"| {dataset_name(r)} | {label(r)} | " + " | ".join(moments) + f" | {latent['encoded_rad_per_frame']:.3f} "
+            f"({latent['true_rad_per_frame']:.3f}) | {latent['alignment']['residual_rad']:.2f} |"
+        )
+    return "\n".join(header + lines)
+
+
+def main(argv):
+    del argv
+    try:
+        results = [load(workdir) for workdir in _WORKDIRS.value]
+    except FileNotFoundError as error:
+        raise app.UsageError(str(error)) from None
+    protocol = results[0]["protocol"]
+    print(
+        f"Pixel MSE x 1e3 over the {protocol['horizon']}-step rollout, frames {protocol['scored_frames'][0]}.."
+        f"{protocol['scored_frames'][1]} of each trajectory, mean ± std over trajectories.\n"
+    )
+    print("Table 1: prediction\n\n" + table_1(results) + "\n")
+    print("Ablation: without L_dyn\n\n" + ablation_table(results) + "\n")
+    print("Test error per predicted step\n\n" + horizon_table(results) + "\n")
+    print("Latent space (test split)\n\n" + latent_table(results) + "\n")
+    if any(r["method"]["leaky_decoder"] for r in results):
+        print(LEAK_NOTE)
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,125 @@
+"""Reading a learned latent frame and inertia against the truth (host-side numpy).
+
+From images alone the latent rotations are defined up to two constant rotations: the
+encoder may learn ``R_enc_t = C R_t B^T`` with a world-side ``C`` (a fixed change of
+camera frame) and a body-side ``B`` (a fixed change of body frame). The body-frame
+angular velocity then transforms as ``Omega_enc = B Omega`` and the inertia as
+``J_enc = s B J B^T`` for any positive scale ``s`` (Euler's equation does not fix it,
+PAPER_NOTES.md "Identifiability"). So a learned ``J`` is compared with the truth by
+scale- and frame-free quantities, the sorted eigenvalues over their sum, and its
+principal axes only after ``B`` is estimated by `align_latent_frame`.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+from scipy.spatial.transform import Rotation as ScipyRotation
+
+
+def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
+    """The rotation ``R`` maximising ``trace(R^T M)`` (the polar factor, det forced to +1)."""
+    u, _, vt = np.linalg.svd(matrix)
+    fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
+    return u @ fix @ vt
+
+
+def orthogonal_procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The rotation ``R`` minimising ``sum_i |R source_i - target_i|^2`` (Kabsch).
+
+    Args:
+      source: ``(n, 3)`` vectors.
+      target: ``(n, 3)`` vectors.
+
+    Returns:
+      ``(3, 3)`` proper rotation.
+    """
+    source, target = np.asarray(source, np.float64), np.asarray(target, np.float64)
+    if source.shape != target.shape or source.ndim != 2 or source.shape[1] != 3:
+        raise ValueError(f"source and target must both be (n, 3), got {source.shape} and {target.shape}")
+    return nearest_rotation(target.T @ source)
+
+
+def _body_increments(rotations: np.ndarray) -> np.ndarray:
+    relative = np.swapaxes(rotations[:, :-1], -1, -2) @ rotations[:, 1:]
+    return ScipyRotation.from_matrix(relative.reshape(-1, 3, 3)).as_rotvec()
+
+
+class FrameAlignment(NamedTuple):
+    """``R_enc ~= world R_true body^T`` and how well it holds.
+
+    Attributes:
+      world: ``(3, 3)`` the constant ``C``.
+      body: ``(3, 3)`` the constant ``B``; a body-frame vector ``x`` of the true body
+        frame is ``B x`` in the latent body frame.
+      residual_rad: mean angle between ``C R_true B^T`` and ``R_enc``.
+    """
+
+    world: np.ndarray
+    body: np.ndarray
+    residual_rad: float
+
+
+def align_latent_frame(encoded: np.ndarray, true: np.ndarray, *, iterations: int = 50) -> FrameAlignment:
+    """Two-sided orthogonal Procrustes between encoded and true rotations.
+
+    Minimises ``sum_{k,t} |C R_true B^T - R_enc|_F^2`` over rotations ``C`` and ``B``:
+    ``B`` starts from the Kabsch fit of the body-frame increments (``log(R_t^T R_{t+1})``
+    transforms by ``B`` alone), then ``C`` and ``B`` are alternately solved in closed
+    form, each step lowering the cost.
+
+    Args:
+      encoded: ``(N, T, 3, 3)`` encoded rotations (T >= 2).
+      true: ``(N, T, 3, 3)`` ground-truth rotations of the same frames.
+      iterations: alternating steps.
+
+    Returns:
+      The `FrameAlignment`.
+    """
+    encoded, true = np.asarray(encoded, np.float64), np.asarray(true, np.float64)
+    if encoded.shape != true.shape or encoded.shape[-2:] != (3, 3) or encoded.ndim != 4 or encoded.shape[1] < 2:
+        raise ValueError(f"encoded and true must both be (N, T>=2, 3, 3), got {encoded.shape} and {true.shape}")
+    flat_encoded, flat_true = encoded.reshape(-1, 3, 3), true.reshape(-1, 3, 3)
+    body = orthogonal_procrustes(_body_increments(true), _body_increments(encoded))
+    for _ in range(iterations):
+        world = nearest_rotation(np.einsum("nij,jk,nlk->il", flat_encoded, body, flat_true))
+        body = nearest_rotation(np.einsum("nji,jk,nkl->il", flat_true, world.T, flat_encoded).T)
+    world = nearest_rotation(np.einsum("nij,jk,nlk->il", flat_encoded, body, flat_true))
+    aligned = world @ flat_true @ body.T
+    residual = ScipyRotation.from_matrix(np.swapaxes(aligned, -1, -2) @ flat_encoded).magnitude()
+    return FrameAlignment(world=world, body=body, residual_rad=float(np.mean(residual)))
+
+
+def normalised_moments(inertia_tensor: np.ndarray) -> np.ndarray:
+    """Sorted eigenvalues of a symmetric ``J`` over their sum: free of scale and frame."""
+    eigenvalues = np.linalg.eigvalsh(np.asarray(inertia_tensor, np.float64))
+    return eigenvalues / eigenvalues.sum()
+
+
+def compare_inertia(learned: np.ndarray, true: np.ndarray, body: np.ndarray | None = None) -> dict:
+    """A learned ``J`` against the true one, through identifiable quantities only.
+
+    Args:
+      learned: ``(3, 3)`` learned ``J`` (latent body frame, any scale).
+      true: ``(3, 3)`` true ``J`` (true body frame).
+      body: the `FrameAlignment.body` rotation, or None to skip the axes.
+
+    Returns:
+      ``learned_normalised_moments``, ``true_normalised_moments``, their
+      ``relative_error`` per moment and its ``max_relative_error``; with ``body`` also
+      ``axis_angles_deg``, the angle between each learned principal axis (moved into the
+      true body frame, ``B^T``) and the true axis of the same rank, sign-free, in [0, 90].
+    """
+    learned_moments, true_moments = normalised_moments(learned), normalised_moments(true)
+    relative = np.abs(learned_moments - true_moments) / true_moments
+    report = {
+        "learned_normalised_moments": learned_moments.tolist(),
+        "true_normalised_moments": true_moments.tolist(),
+        "relative_error": relative.tolist(),
+        "max_relative_error": float(relative.max()),
+    }
+    if body is not None:
+        _, learned_axes = np.linalg.eigh(body.T @ np.asarray(learned, np.float64) @ body)
+        _, true_axes = np.linalg.eigh(np.asarray(true, np.float64))
+        cosines = np.clip(np.abs(np.sum(learned_axes * true_axes, axis=0)), 0.0, 1.0)
+        report["axis_angles_deg"] = np.degrees(np.arccos(cosines)).tolist()
+    return report

@@ -1,0 +1,333 @@
+"""Evaluates a trained workdir: ``eval.json`` and the figures of the paper's results.
+
+The boundary between a run directory (``config.json``, checkpoints, ``metrics.jsonl``)
+and the plain functions of `so3jax.evaluate`, `so3jax.alignment` and `so3jax.figures`.
+`evaluate_workdir` restores a checkpoint, scores the train and test splits with the
+protocol of `so3jax.evaluate` (the docstring there says exactly which frames condition
+and which are scored), reads the latent against the truth on the test split (frame
+alignment, latent speed, and for the Lie-Poisson model the inertia, momenta and energy),
+and writes ``WORKDIR/eval.json`` and ``WORKDIR/figures/``.
+
+Units of the momentum and energy figures: the true body frame and the dataset's seconds.
+The learned ``J`` is scaled to the true trace (its scale is not identifiable) and moved
+into the true body frame with the alignment's ``B``.
+"""
+
+import json
+import os
+import pathlib
+import tempfile
+
+import jax
+import ml_collections
+import numpy as np
+from scipy.spatial.transform import Rotation as ScipyRotation
+
+from so3jax import alignment, baselines, data, evaluate, figures, model, train, train_step, windows
+from so3jax.checkpoints import RunCheckpoints
+from so3jax.metrics_log import read_metrics
+
+EVAL_FILE = "eval.json"
+FIGURES_DIR = "figures"
+STRIP_TRAJECTORIES = 4
+STRIP_EVERY = 3  # every third scored frame in the image strip
+
+_DEFAULTS = {  # fields of configs written before they existed
+    ("model", "dynamics"): "lie_poisson",
+    ("model", "unpool_with_ground_truth_indices"): False,
+    ("loss_weights", "latent_vector"): 1.0,
+}
+
+
+def load_config(workdir: pathlib.Path) -> ml_collections.ConfigDict:
+    """The resolved config a run wrote to ``WORKDIR/config.json``."""
+    path = workdir / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: is {workdir} a workdir written by experiments.run?")
+    config = ml_collections.ConfigDict(json.loads(path.read_text()))
+    for (section, field), value in _DEFAULTS.items():
+        if field not in config[section]:
+            config[section][field] = value
+    if "eval" not in config:
+        config.eval = ml_collections.ConfigDict({"first_scored_frame": 9, "horizon": 30})
+    return config
+
+
+def restore_variables(spec: model.ModelSpec, config, workdir: pathlib.Path, checkpoint: str):
+    """``({"params", "batch_stats"}, step)`` of the ``"latest"`` or ``"best"`` checkpoint."""
+    if checkpoint not in ("latest", "best"):
+        raise ValueError(f"checkpoint must be 'latest' or 'best', got {checkpoint!r}")
+    optimizer = train_step.make_optimizer(train.recipe_from_config(config, 1))
+    target = jax.eval_shape(lambda: train_step.init_train_state(spec, optimizer, key=jax.random.key(0)))
+    checkpoints = RunCheckpoints(workdir, keep=int(config.training.keep_checkpoints))
+    try:
+        state = checkpoints.restore(target, best=checkpoint == "best")
+    finally:
+        checkpoints.close()
+    return {"params": state.params, "batch_stats": state.batch_stats}, int(state.step)
+
+
+def _atomic_write_text(path: pathlib.Path, text: str) -> None:
+    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(descriptor, "w", encoding="utf-8") as stream:
+        stream.write(text)
+    os.chmod(temporary, 0o644)
+    os.replace(temporary, path)
+
+
+def _training_minutes(records: list[dict]) -> float:
+    """Wall minutes of the logged training intervals (compilation included)."""
+    train_records = sorted((r for r in records if r["split"] == "train"), key=lambda r: r["step"])
+    minutes, previous = 0.0, 0
+    for record in train_records:
+        if record["step"] > previous and record.get("steps_per_second"):
+            minutes += (record["step"] - previous) / record["steps_per_second"] / 60.0
+        previous = record["step"]
+    return minutes
+
+
+def _rotation_speeds(rotations: np.ndarray) -> np.ndarray:
+    relative = np.swapaxes(rotations[:, :-1], -1, -2) @ rotations[:, 1:]
+    return ScipyRotation.from_matrix(relative.reshape(-1, 3, 3)).magnitude().reshape(relative.shape[:2])
+
+
+def _body_rates(rotations: np.ndarray, dt: float) -> np.ndarray:
+    relative = np.swapaxes(rotations[:, :-1], -1, -2) @ rotations[:, 1:]
+    return ScipyRotation.from_matrix(relative.reshape(-1, 3, 3)).as_rotvec().reshape(*relative.shape[:2], 3) / dt
+
+
+def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEvaluation, protocol) -> tuple:
+    """The interpretability figures of the test split (module docstring for units).
+
+    Returns:
+      ``(report, curves)``: the JSON-ready summary, and per-frame arrays of the first
+      test trajectory for the figures.
+    """
+    first = protocol.first_scored_frame
+    true_rotations = np.asarray(dataset.rotations[test_index][:, : protocol.num_frames], np.float64)
+    encoded = result.encoded_rotations.astype(np.float64)
+    frame_alignment = alignment.align_latent_frame(encoded, true_rotations)
+    encoded_speed, true_speed = _rotation_speeds(encoded).mean(), _rotation_speeds(true_rotations).mean()
+    report = {
+        "alignment": {
+            "world_rotation": frame_alignment.world.tolist(),
+            "body_rotation": frame_alignment.body.tolist(),
+            "residual_rad": frame_alignment.residual_rad,
+        },
+        "encoded_rad_per_frame": float(encoded_speed),
+        "true_rad_per_frame": float(true_speed),
+        "speed_ratio": float(encoded_speed / true_speed),
+    }
+    curves = {
+        "aligned_true_rotations": frame_alignment.world @ true_rotations[0] @ frame_alignment.body.T,
+    }
+    if spec.dynamics != "lie_poisson":
+        return report, curves
+    learned = np.linalg.inv(np.asarray(model.inverse_inertia_of(variables["params"]), np.float64))
+    true_inertia = np.linalg.inv(dataset.inverse_inertia)
+    report["inertia"] = {
+        **alignment.compare_inertia(learned, true_inertia, frame_alignment.body),
+        "learned_inertia": learned.tolist(),
+        "true_inertia": true_inertia.tolist(),
+    }
+    # Momenta in the true body frame and the dataset's units: J scaled to the true trace.
+    dt, body = float(dataset.metadata["dt"]), frame_alignment.body
+    scale = np.trace(true_inertia) / np.trace(learned)
+    aligned_inertia = scale * body.T @ learned @ body
+    true_momenta = np.asarray(dataset.angular_momentum[test_index][:, : protocol.num_frames], np.float64)
+    # Two-frame rates are midpoint rates: compare with the mean of the end-point momenta.
+    encoded_momenta = _body_rates(encoded, dt) @ body @ aligned_inertia.T
+    midpoint_truth = 0.5 * (true_momenta[:, :-1] + true_momenta[:, 1:])
+    predicted_momenta = scale * (spec.frame_dt / dt) * result.predicted_momenta.astype(np.float64) @ body
+    predicted_truth = true_momenta[:, first - 2 :]
+
+    def relative_rms(estimate, truth):
+        return float(np.sqrt(np.mean(np.sum((estimate - truth) ** 2, -1)) / np.mean(np.sum(truth**2, -1))))
+
+    inverse = np.linalg.inv(aligned_inertia)
+    true_inverse = dataset.inverse_inertia
+
+    def energy(momenta, inverse_inertia):
+        return 0.5 * np.einsum("...i,ij,...j->...", momenta, inverse_inertia, momenta)
+
+    predicted_energy = energy(predicted_momenta, inverse)
+    report["momentum"] = {
+        "encoded_relative_rms_error": relative_rms(encoded_momenta, midpoint_truth),
+        "predicted_relative_rms_error": relative_rms(predicted_momenta, predicted_truth),
+        "predicted_energy_relative_drift": float(
+            np.mean(np.max(np.abs(predicted_energy - predicted_energy[:, :1]), axis=1) / predicted_energy[:, 0])
+        ),
+        "encoded_energy_relative_std": float(
+            np.mean(energy(encoded_momenta, inverse).std(axis=1) / energy(encoded_momenta, inverse).mean(axis=1))
+        ),
+        "note": "true body frame and the dataset's units; learned J scaled to the true trace",
+    }
+    # Per-frame curves of the first test trajectory on frames 0 .. F+H-1 (NaN where undefined).
+    frames = protocol.num_frames
+    encoded_at_frames = np.full((frames, 3), np.nan)
+    encoded_at_frames[1:-1] = 0.5 * (encoded_momenta[0, :-1] + encoded_momenta[0, 1:])
+    predicted_at_frames = np.full((frames, 3), np.nan)
+    predicted_at_frames[first - 2 :] = predicted_momenta[0]
+    curves.update(
+        times=np.arange(frames),
+        true_momenta=true_momenta[0],
+        encoded_momenta=encoded_at_frames,
+        predicted_momenta=predicted_at_frames,
+        true_energy=energy(true_momenta[0], true_inverse),
+        encoded_energy=energy(encoded_at_frames, inverse),
+        predicted_energy=energy(predicted_at_frames, inverse),
+        true_norm=np.linalg.norm(true_momenta[0], axis=-1),
+        encoded_norm=np.linalg.norm(encoded_at_frames, axis=-1),
+        predicted_norm=np.linalg.norm(predicted_at_frames, axis=-1),
+    )
+    return report, curves
+
+
+def _figures(workdir, spec, variables, dataset, test_index, result, protocol, latent, curves, records) -> dict:
+    """Writes every figure; returns name -> path relative to the workdir."""
+    out = workdir / FIGURES_DIR
+    first, count = protocol.first_scored_frame, protocol.num_frames
+    shown = test_index[:STRIP_TRAJECTORIES]
+    frames = np.asarray(dataset.images[shown][:, :count], np.float32) / 255.0
+    rollouts = jax.jit(jax.vmap(lambda v, f: evaluate.rollout_trajectory(spec, v, f, protocol), in_axes=(None, 0)))(
+        variables, frames
+    )
+    predictions = np.asarray(rollouts.predictions)
+    columns = np.arange(0, protocol.horizon, STRIP_EVERY)
+    written = {
+        "prediction_strip": figures.save_image_strip(
+            out / "prediction_strip.png", frames[:, first:count][:, columns], predictions[:, columns],
+            frame_indices=[int(first + c) for c in columns], title="test trajectories: truth and prediction",
+        ),
+        "rollout_gif": figures.save_rollout_gif(out / "rollout.gif", frames[0, first:count], predictions[0]),
+        "latent_s2s2": figures.save_s2s2_trajectories(
+            out / "latent_s2s2.png", result.encoded_rotations[0, first:count], result.predicted_rotations[0],
+            true_rotations=curves["aligned_true_rotations"][first:count],
+        ),
+        "horizon_mse": figures.save_horizon_curves(
+            out / "horizon_mse_test.png",
+            {
+                name.replace("_", " "): (np.asarray(row["per_step_mean"]), np.asarray(row["per_step_std"]))
+                for name, row in latent["test_rows"].items()
+            },
+            scored_frames=list(range(first, count)),
+        ),
+    }  # fmt: skip
+    if any(name in record for record in records for name in train_step.LOSS_TERMS):
+        written["loss_curves"] = figures.save_loss_curves(out / "loss_curves.png", records)
+    if "inertia" in latent:
+        written["inertia"] = figures.save_inertia_comparison(
+            out / "inertia.png", latent["inertia"]["learned_normalised_moments"],
+            latent["inertia"]["true_normalised_moments"], axis_angles_deg=latent["inertia"]["axis_angles_deg"],
+        )  # fmt: skip
+        written["momentum"] = figures.save_momentum_trajectories(
+            out / "momentum.png", curves["times"], curves["true_momenta"], curves["encoded_momenta"],
+            curves["predicted_momenta"],
+        )  # fmt: skip
+        written["energy"] = figures.save_energy_and_casimir(
+            out / "energy.png", curves["times"],
+            **{f"{kind}_{what}": curves[f"{kind}_{what}"] for kind in ("true", "encoded", "predicted") for what in ("energy", "norm")},
+        )  # fmt: skip
+    return {name: str(path.relative_to(workdir)) for name, path in written.items()}
+
+
+def method_label(spec: model.ModelSpec, config) -> str:
+    """A table row's name for a run: the dynamics, the ablation and the leak marked."""
+    label = {"lie_poisson": "Ours (Lie-Poisson)", "lstm": "LSTM baseline", "neural_ode": "Neural ODE baseline"}[
+        spec.dynamics
+    ]
+    if float(config.loss_weights.dyn) == 0.0:
+        label += " without L_dyn"
+    if spec.unpool_with_ground_truth_indices:
+        label += ", leaky decoder (unpools with ground-truth indices)"
+    return label
+
+
+def evaluate_workdir(
+    workdir: str | pathlib.Path, *, checkpoint: str = "latest", show_progress: bool = True, chunk: int = 32
+) -> dict:
+    """Evaluates a trained run and writes ``eval.json`` and ``figures/`` into its workdir.
+
+    Args:
+      workdir: a directory written by ``experiments.run``.
+      checkpoint: ``"latest"`` or ``"best"`` (lowest validation loss).
+      show_progress: progress bars.
+      chunk: trajectories per jitted call.
+
+    Returns:
+      The contents of ``eval.json``.
+    """
+    workdir = pathlib.Path(workdir)
+    config = load_config(workdir)
+    dataset = data.load_dataset(config.dataset.path)
+    splits = windows.split_trajectories(
+        dataset.images.shape[0],
+        test_fraction=config.dataset.test_fraction,
+        val_fraction=config.dataset.val_fraction,
+        seed=config.seed,
+    )
+    spec = train.model_spec_from_config(config, dataset)
+    protocol = evaluate.Protocol(int(config.eval.first_scored_frame), int(config.eval.horizon))
+    protocol.check(dataset.images.shape[1], evaluate.CONDITIONING_FRAMES[spec.dynamics])
+    variables, step = restore_variables(spec, config, workdir, checkpoint)
+    mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
+    rows, results = {}, {}
+    for split in ("train", "test"):
+        if not len(splits[split]):
+            continue
+        results[split] = evaluate.evaluate_split(
+            spec, variables, dataset.images[splits[split]], mean_image, protocol,
+            chunk=chunk, description=f"evaluate {split}", show_progress=show_progress,
+        )  # fmt: skip
+        rows[split] = {name: evaluate.summarise(errors) for name, errors in results[split].per_step_mse.items()}
+    if "test" not in results:
+        raise ValueError(f"{workdir}: the dataset's test split is empty (config.dataset.test_fraction)")
+    latent, curves = latent_report(spec, variables, dataset, splits["test"], results["test"], protocol)
+    records = read_metrics(workdir / "metrics.jsonl") if (workdir / "metrics.jsonl").exists() else []
+    figure_paths = _figures(
+        workdir, spec, variables, dataset, splits["test"], results["test"], protocol,
+        {**latent, "test_rows": rows["test"]}, curves, records,
+    )  # fmt: skip
+    dynamics_params = variables["params"][model.DYNAMICS_PARAMS[spec.dynamics]]
+    report = {
+        "method": {
+            "label": method_label(spec, config),
+            "dynamics": spec.dynamics,
+            "without_dynamics_loss": float(config.loss_weights.dyn) == 0.0,
+            "leaky_decoder": spec.unpool_with_ground_truth_indices,
+            "decoder_kind": spec.decoder_kind,
+            "conditioning_frames": evaluate.CONDITIONING_FRAMES[spec.dynamics],
+            "dynamics_parameter_count": baselines.parameter_count(dynamics_params),
+            "loss_weights": {name: float(value) for name, value in config.loss_weights.items()},
+        },
+        "dataset": {
+            "path": str(config.dataset.path),
+            "preset": dataset.metadata.get("preset"),
+            "num_trajectories": int(dataset.images.shape[0]),
+            "num_frames": int(dataset.images.shape[1]),
+            "image_size": int(dataset.images.shape[2]),
+            "dt": float(dataset.metadata["dt"]),
+        },
+        "splits": {name: int(len(index)) for name, index in splits.items()},
+        "checkpoint": {"which": checkpoint, "step": step},
+        "budget": {
+            "train_steps": step,
+            "batch_size": int(config.training.batch_size),
+            "seq_len": int(config.training.seq_len),
+            "train_minutes": round(_training_minutes(records), 2),
+            "devices": [str(device) for device in jax.devices()],
+        },
+        "protocol": {
+            "first_scored_frame": protocol.first_scored_frame,
+            "horizon": protocol.horizon,
+            "scored_frames": [protocol.first_scored_frame, protocol.num_frames - 1],
+            "mse_scale": evaluate.MSE_SCALE,
+            "description": "pixel MSE x mse_scale; mean and std over trajectories of the mean over scored frames",
+        },
+        "pixel_mse": rows,
+        "latent": latent,
+        "figures": figure_paths,
+        "config": json.loads(config.to_json_best_effort()),
+    }
+    _atomic_write_text(workdir / EVAL_FILE, json.dumps(report, indent=2) + "\n")
+    return report
