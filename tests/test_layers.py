@@ -250,3 +250,17 @@ def test_max_pool_module_equals_the_function():
         module = layers.MaxPool2x2(impl=impl)
         assert module.init(jax.random.PRNGKey(0), x) == {}
         np.testing.assert_array_equal(module.apply({}, x), nn.max_pool(x, (2, 2), (2, 2)))
+
+
+def test_argmax_mask_is_the_gradient_of_xla_max_pool():
+    # select_and_scatter (XLA's max-pool gradient) routes each window's cotangent to its
+    # first maximum in row-major order: the pooling indices, independently computed.
+    x = jax.random.normal(jax.random.key(0), (2, 8, 6, 3))
+    x = x.at[0, :2, :2, 0].set(1.5)  # an all-tie window: the first element wins
+    reference = jax.grad(lambda x: jnp.sum(nn.max_pool(x, (2, 2), strides=(2, 2), padding="VALID")))(x)
+    mask = layers.max_pool_argmax_mask(x)
+    np.testing.assert_array_equal(mask, reference)
+    assert float(mask[0, 0, 0, 0]) == 1.0 and float(mask[0, :2, :2, 0].sum()) == 1.0
+    # Max-unpooling with the mask puts each maximum back where it was, zeros elsewhere.
+    unpooled = layers.upsample_nearest_2x(layers.max_pool_2x2(x)) * mask
+    np.testing.assert_array_equal(unpooled, jnp.where(mask > 0, x, 0.0))

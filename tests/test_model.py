@@ -135,3 +135,66 @@ def test_chunked_convolution_blocks_give_the_same_losses_and_gradients(conv_impl
     floor = 1e-6 * max(float(np.abs(leaf).max()) for leaf in jax.tree.leaves(grads[0]))
     for chunked, whole in zip(jax.tree.leaves(grads[1]), jax.tree.leaves(grads[0]), strict=True):
         np.testing.assert_allclose(chunked, whole, rtol=1e-3, atol=max(floor, 1e-4 * float(np.abs(whole).max())))
+
+
+def _predictions_after_changing_frame(spec, changed_frame):
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    frames = jax.random.uniform(jax.random.key(1), (1, 4, 28, 28, 3))
+    changed = frames.at[0, changed_frame].set(jax.random.uniform(jax.random.key(2), (28, 28, 3)))
+    before, _ = model.predict_windows(spec, variables, frames, train=False)
+    after, _ = model.predict_windows(spec, variables, changed, train=False)
+    return np.asarray(before.predictions), np.asarray(after.predictions)
+
+
+@pytest.mark.parametrize("dynamics", ["lie_poisson", "lstm", "neural_ode"])
+def test_a_prediction_never_sees_the_frame_it_predicts(dynamics):
+    # Frame 3 is predicted (prediction index 2) from frames 0-1 (model), 0-2 (LSTM) or 0
+    # (Neural ODE): changing frame 3 must leave its prediction bit for bit unchanged.
+    before, after = _predictions_after_changing_frame(model.ModelSpec(dynamics=dynamics), changed_frame=3)
+    np.testing.assert_array_equal(before[0, 2], after[0, 2])
+
+
+def test_the_leaky_decoder_sees_the_ground_truth_of_the_frame_it_predicts():
+    spec = model.ModelSpec(unpool_with_ground_truth_indices=True)
+    before, after = _predictions_after_changing_frame(spec, changed_frame=3)
+    np.testing.assert_array_equal(before[0, :2], after[0, :2])  # earlier predictions: untouched
+    assert np.abs(before[0, 2] - after[0, 2]).max() > 1e-3  # the leak
+
+
+def test_the_leaky_decoder_is_an_explicit_mirror_only_opt_in():
+    assert model.ModelSpec().unpool_with_ground_truth_indices is False
+    with pytest.raises(ValueError, match="needs decoder_kind='mirror'"):
+        model.ModelSpec(decoder_kind="upsample", unpool_with_ground_truth_indices=True)
+    with pytest.raises(ValueError, match="dynamics must be one of"):
+        model.ModelSpec(dynamics="gru")
+
+
+def test_pool_masks_are_one_hot_per_window_and_unpool_the_encoders_maxima():
+    spec = model.ModelSpec()
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    images = jax.random.uniform(jax.random.key(3), (3, 28, 28, 3))
+    (rotations, masks), _ = model.encode(spec, variables, images, return_pool_masks=True)
+    plain, _ = model.encode(spec, variables, images)
+    np.testing.assert_array_equal(rotations, plain)
+    assert [m.shape for m in masks] == [(3, 24, 24, 16), (3, 8, 8, 32)]
+    for mask in masks:
+        windows = np.asarray(mask).reshape(3, mask.shape[1] // 2, 2, mask.shape[2] // 2, 2, -1)
+        np.testing.assert_array_equal(windows.sum(axis=(2, 4)), 1.0)
+
+
+@pytest.mark.parametrize("dynamics", ["lstm", "neural_ode"])
+def test_baselines_use_the_latent_mse_and_the_model_its_three_latent_terms(dynamics):
+    frames = jax.random.uniform(jax.random.key(1), (2, 4, 28, 28, 3))
+    terms = {}
+    for name in ("lie_poisson", dynamics):
+        spec = model.ModelSpec(dynamics=name)
+        prediction, _ = model.predict_windows(
+            spec, model.init_variables(spec, key=jax.random.key(0)), frames, train=True
+        )
+        terms[name] = {key: float(value) for key, value in model.loss_terms(frames, prediction).items()}
+        assert prediction.predicted_rotations.shape == (2, 4, 3, 3)
+    assert terms["lie_poisson"]["latent_vector"] == 0.0 and terms["lie_poisson"]["latent_rotation"] > 0
+    assert terms[dynamics]["latent_vector"] > 0
+    assert terms[dynamics]["latent_rotation"] == terms[dynamics]["latent_momentum"] == terms[dynamics]["energy"] == 0.0
+    # Hand value of the baseline's latent term: MSE of the 6-vectors.
+    assert float(losses.latent_vector_loss(jnp.ones((2, 6)), jnp.zeros((2, 6)))) == pytest.approx(1.0)

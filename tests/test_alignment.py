@@ -1,0 +1,77 @@
+"""so3jax.alignment: Procrustes, the two-sided latent-frame fit, the inertia comparison."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation as ScipyRotation
+
+from so3jax import alignment, dynamics, so3
+
+
+def _trajectories(num, frames, seed):
+    # Free rigid-body rotations of an asymmetric body: smooth, varied, like the datasets.
+    rng = np.random.default_rng(seed)
+    inverse_inertia = np.diag([2.4, 0.71, 0.6])
+    out = []
+    for q0 in ScipyRotation.random(num, random_state=seed).as_quat(scalar_first=True):
+        pi0 = rng.normal(size=3)
+        pi0 *= 50.0 / np.linalg.norm(pi0)
+        states = dynamics.rollout(q0, pi0, inverse_inertia, 1e-3, frames - 1)
+        out.append(np.asarray(so3.quaternion_to_rotation(states.q), np.float64))
+    return np.stack(out)
+
+
+def test_orthogonal_procrustes_recovers_a_known_rotation():
+    rng = np.random.default_rng(0)
+    rotation = ScipyRotation.random(random_state=1).as_matrix()
+    source = rng.normal(size=(40, 3))
+    target = source @ rotation.T + 1e-3 * rng.normal(size=(40, 3))
+    found = alignment.orthogonal_procrustes(source, target)
+    assert ScipyRotation.from_matrix(found.T @ rotation).magnitude() < 2e-3
+    assert np.isclose(np.linalg.det(found), 1.0)
+
+
+def test_orthogonal_procrustes_returns_a_rotation_for_reflected_data():
+    rng = np.random.default_rng(2)
+    source = rng.normal(size=(30, 3))
+    found = alignment.orthogonal_procrustes(source, source * np.array([1.0, 1.0, -1.0]))
+    np.testing.assert_allclose(found.T @ found, np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(found), 1.0)
+
+
+def test_procrustes_rejects_mismatched_shapes():
+    with pytest.raises(ValueError, match="source and target"):
+        alignment.orthogonal_procrustes(np.zeros((4, 3)), np.zeros((5, 3)))
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.02])
+def test_align_latent_frame_recovers_world_and_body_rotations(noise):
+    true = _trajectories(6, 20, seed=3)
+    world, body = ScipyRotation.random(2, random_state=4).as_matrix()
+    encoded = world @ true @ body.T
+    if noise:
+        perturb = ScipyRotation.from_rotvec(noise * np.random.default_rng(5).normal(size=(6 * 20, 3))).as_matrix()
+        encoded = encoded @ perturb.reshape(6, 20, 3, 3)
+    fit = alignment.align_latent_frame(encoded, true)
+    assert ScipyRotation.from_matrix(fit.world.T @ world).magnitude() < 0.01 + noise
+    assert ScipyRotation.from_matrix(fit.body.T @ body).magnitude() < 0.01 + noise
+    assert fit.residual_rad < 1e-6 + 2 * noise
+
+
+def test_normalised_comparison_is_free_of_scale_and_frame():
+    true = np.diag([0.36, 1.22, 1.44])
+    rotation = ScipyRotation.random(random_state=6).as_matrix()
+    learned = 7.5 * rotation @ true @ rotation.T
+    report = alignment.compare_inertia(learned, true, rotation)
+    assert report["max_relative_error"] < 1e-12
+    np.testing.assert_allclose(report["axis_angles_deg"], 0.0, atol=1e-5)
+    np.testing.assert_allclose(sum(report["learned_normalised_moments"]), 1.0)
+    # A wrong body alignment shows in the axes but not in the moments.
+    wrong = alignment.compare_inertia(learned, true, np.eye(3))
+    assert wrong["max_relative_error"] < 1e-12 and max(wrong["axis_angles_deg"]) > 5.0
+
+
+def test_compare_inertia_reports_the_error_of_an_isotropic_guess():
+    report = alignment.compare_inertia(np.eye(3), np.diag([1.0, 2.0, 3.0]))
+    np.testing.assert_allclose(report["true_normalised_moments"], [1 / 6, 2 / 6, 3 / 6])
+    np.testing.assert_allclose(report["relative_error"], [1.0, 0.0, 1 / 3], atol=1e-12)
+    assert "axis_angles_deg" not in report

@@ -1,0 +1,180 @@
+"""so3jax.evaluate, so3jax.report, experiments.evaluate and experiments.table.
+
+The rollout protocol against hand computations, then one tiny trained test-config run
+evaluated end to end through the command lines.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from PIL import Image
+
+from so3jax import evaluate, model
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PROTOCOL = evaluate.Protocol(first_scored_frame=9, horizon=4)
+
+
+def _images(num=5, frames=14, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, size=(num, frames, 28, 28, 3), dtype=np.uint8)
+
+
+def test_a_model_that_returns_the_truth_scores_zero_and_the_reference_rows_match_by_hand(monkeypatch):
+    def oracle(spec, variables, frames, protocol):
+        first, count = protocol.first_scored_frame, protocol.num_frames
+        eye = jnp.broadcast_to(jnp.eye(3), (protocol.horizon, 3, 3))
+        return evaluate.TrajectoryRollout(
+            predictions=frames[first:count], reconstructions=0.5 * frames[first:count],
+            encoded_rotations=jnp.broadcast_to(jnp.eye(3), (count, 3, 3)), predicted_rotations=eye,
+            predicted_momenta=jnp.zeros((protocol.horizon + 2, 3)),
+        )  # fmt: skip
+
+    monkeypatch.setattr(evaluate, "rollout_trajectory", oracle)
+    images = _images()
+    mean_image = np.full((28, 28, 3), 0.25, np.float32)
+    result = evaluate.evaluate_split(model.ModelSpec(), {}, images, mean_image, PROTOCOL, chunk=2, show_progress=False)
+    frames = images.astype(np.float64) / 255.0
+    scored = frames[:, 9:13]
+    np.testing.assert_array_equal(result.per_step_mse["prediction"], 0.0)
+    repeat = np.mean((scored - frames[:, 8:9]) ** 2, axis=(-3, -2, -1))
+    np.testing.assert_allclose(result.per_step_mse["repeat_last_frame"], repeat, rtol=1e-5)
+    np.testing.assert_allclose(
+        result.per_step_mse["mean_training_image"], np.mean((scored - 0.25) ** 2, axis=(-3, -2, -1)), rtol=1e-5
+    )
+    np.testing.assert_allclose(
+        result.per_step_mse["autoencoder"], np.mean((0.5 * scored) ** 2, axis=(-3, -2, -1)), rtol=1e-5
+    )
+    assert result.per_step_mse["prediction"].shape == (5, 4)  # 5 trajectories: chunks of 2, last one padded
+    summary = evaluate.summarise(result.per_step_mse["repeat_last_frame"])
+    assert summary["mean"] == pytest.approx(1e3 * repeat.mean(axis=1).mean(), rel=1e-5)
+    assert summary["std"] == pytest.approx(1e3 * repeat.mean(axis=1).std(), rel=1e-5)
+    assert len(summary["per_step_mean"]) == 4 and summary["num_trajectories"] == 5
+
+
+@pytest.mark.parametrize(
+    ("dynamics", "leaky"), [("lie_poisson", False), ("lstm", False), ("neural_ode", False), ("lie_poisson", True)]
+)
+def test_every_method_is_scored_on_the_same_frames(dynamics, leaky):
+    spec = model.ModelSpec(dynamics=dynamics, unpool_with_ground_truth_indices=leaky, frame_dt=1.0)
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    images = _images(num=3)
+    result = evaluate.evaluate_split(
+        spec, variables, images, np.zeros((28, 28, 3), np.float32), PROTOCOL, show_progress=False
+    )
+    assert result.per_step_mse["prediction"].shape == (3, 4)
+    assert result.encoded_rotations.shape == (3, 13, 3, 3) and result.predicted_rotations.shape == (3, 4, 3, 3)
+    # The reference rows do not depend on the method.
+    baseline = np.mean((images[:, 9:13] / 255.0 - images[:, 8:9] / 255.0) ** 2, axis=(-3, -2, -1))
+    np.testing.assert_allclose(result.per_step_mse["repeat_last_frame"], baseline, rtol=1e-5)
+    rotations = result.predicted_rotations.astype(np.float64)
+    np.testing.assert_allclose(
+        rotations @ np.swapaxes(rotations, -1, -2), np.broadcast_to(np.eye(3), rotations.shape), atol=1e-5
+    )
+
+
+def test_the_protocol_refuses_trajectories_too_short_or_too_little_conditioning():
+    with pytest.raises(ValueError, match="too short to score frames 9..38"):
+        evaluate.Protocol().check(num_frames=30, conditioning=2)
+    with pytest.raises(ValueError, match="at least the 9 conditioning frames"):
+        evaluate.Protocol(first_scored_frame=5).check(num_frames=100, conditioning=9)
+
+
+@pytest.fixture(scope="module")
+def evaluated_workdir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evaluated")
+    workdir = root / "run"
+    run = [
+        sys.executable, "-m", "experiments.run", "--config=experiments/configs/test.py", f"--workdir={workdir}",
+        f"--config.dataset.path={root / 'data'}",
+    ]  # fmt: skip
+    subprocess.run(run, cwd=REPO, check=True, capture_output=True)
+    evaluation = subprocess.run(
+        [sys.executable, "-m", "experiments.evaluate", f"--workdir={workdir}"],
+        cwd=REPO, check=True, capture_output=True, text=True,
+    )  # fmt: skip
+    return workdir, evaluation.stdout
+
+
+def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
+    workdir, stdout = evaluated_workdir
+    result = json.loads((workdir / "eval.json").read_text())
+    assert {
+        "method",
+        "dataset",
+        "splits",
+        "checkpoint",
+        "budget",
+        "protocol",
+        "pixel_mse",
+        "latent",
+        "figures",
+        "config",
+    } <= set(result)
+    assert result["checkpoint"] == {"which": "latest", "step": 8}
+    assert result["splits"] == {"train": 7, "val": 1, "test": 2}
+    assert result["method"]["dynamics_parameter_count"] == 6 and result["method"]["conditioning_frames"] == 2
+    assert result["protocol"]["scored_frames"] == [9, 11]
+    for split, count in (("train", 7), ("test", 2)):
+        rows = result["pixel_mse"][split]
+        assert set(rows) == {"prediction", "repeat_last_frame", "mean_training_image", "autoencoder"}
+        for row in rows.values():
+            assert len(row["per_step_mean"]) == 3 and row["num_trajectories"] == count
+            assert row["mean"] > 0 and row["std"] >= 0
+    inertia = result["latent"]["inertia"]
+    assert len(inertia["learned_normalised_moments"]) == 3 and sum(inertia["true_normalised_moments"]) == pytest.approx(
+        1
+    )
+    assert len(inertia["axis_angles_deg"]) == 3
+    assert "momentum" in result["latent"] and result["latent"]["true_rad_per_frame"] > 0
+    assert "Ours (Lie-Poisson) at step 8" in stdout
+
+
+def test_every_figure_is_a_valid_non_empty_image(evaluated_workdir):
+    workdir, _ = evaluated_workdir
+    written = json.loads((workdir / "eval.json").read_text())["figures"]
+    expected = {
+        "prediction_strip",
+        "rollout_gif",
+        "latent_s2s2",
+        "horizon_mse",
+        "loss_curves",
+        "inertia",
+        "momentum",
+        "energy",
+    }
+    assert set(written) == expected
+    for name, relative in written.items():
+        path = workdir / relative
+        assert path.stat().st_size > 0, name
+        with Image.open(path) as image:
+            image.verify()
+        with Image.open(path) as image:
+            assert image.format == ("GIF" if name == "rollout_gif" else "PNG") and min(image.size) > 50, name
+
+
+def test_the_table_prints_the_run_with_reference_rows(evaluated_workdir):
+    workdir, _ = evaluated_workdir
+    table = subprocess.run(
+        [sys.executable, "-m", "experiments.table", f"--workdirs={workdir}"],
+        cwd=REPO, check=True, capture_output=True, text=True,
+    ).stdout  # fmt: skip
+    result = json.loads((workdir / "eval.json").read_text())
+    test_row = result["pixel_mse"]["test"]["prediction"]
+    assert "| Ours (Lie-Poisson) | " in table
+    assert f"{test_row['mean']:.2f} ± {test_row['std']:.2f}" in table
+    assert "repeat last conditioning frame (reference)" in table and "mean training image (reference)" in table
+    assert "Ablation" in table and "Latent space" in table
+
+
+def test_evaluating_a_directory_without_a_run_names_what_is_missing(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "experiments.evaluate", f"--workdir={tmp_path}"],
+        cwd=REPO, capture_output=True, text=True,
+    )  # fmt: skip
+    assert result.returncode != 0 and "config.json not found" in result.stderr
