@@ -32,6 +32,14 @@ FIGURES_DIR = "figures"
 STRIP_TRAJECTORIES = 4
 STRIP_EVERY = 3  # every third scored frame in the image strip
 
+# The rows of the per-step figure, the method first (so3jax.evaluate.SplitEvaluation).
+ROW_LABELS = {
+    "prediction": "prediction (this run)",
+    "repeat_last_frame": "repeat last conditioning frame",
+    "mean_training_image": "mean training image",
+    "autoencoder": "autoencoder D(E(I_t)) (floor)",
+}
+
 _DEFAULTS = {  # fields of configs written before they existed
     ("model", "dynamics"): "lie_poisson",
     ("model", "unpool_with_ground_truth_indices"): False,
@@ -183,7 +191,9 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
     return report, curves
 
 
-def _figures(workdir, spec, variables, dataset, test_index, result, protocol, latent, curves, records) -> dict:
+def _figures(
+    workdir, spec, variables, dataset, test_index, result, protocol, latent, curves, records, test_rows
+) -> dict:
     """Writes every figure; returns name -> path relative to the workdir."""
     out = workdir / FIGURES_DIR
     first, count = protocol.first_scored_frame, protocol.num_frames
@@ -207,8 +217,8 @@ def _figures(workdir, spec, variables, dataset, test_index, result, protocol, la
         "horizon_mse": figures.save_horizon_curves(
             out / "horizon_mse_test.png",
             {
-                name.replace("_", " "): (np.asarray(row["per_step_mean"]), np.asarray(row["per_step_std"]))
-                for name, row in latent["test_rows"].items()
+                text: (np.asarray(test_rows[name]["per_step_mean"]), np.asarray(test_rows[name]["per_step_std"]))
+                for name, text in ROW_LABELS.items()
             },
             scored_frames=list(range(first, count)),
         ),
@@ -286,7 +296,7 @@ def evaluate_workdir(
     records = read_metrics(workdir / "metrics.jsonl") if (workdir / "metrics.jsonl").exists() else []
     figure_paths = _figures(
         workdir, spec, variables, dataset, splits["test"], results["test"], protocol,
-        {**latent, "test_rows": rows["test"]}, curves, records,
+        latent, curves, records, rows["test"],
     )  # fmt: skip
     dynamics_params = variables["params"][model.DYNAMICS_PARAMS[spec.dynamics]]
     report = {
