@@ -17,6 +17,7 @@ if not os.environ.get("SO3JAX_NO_YNN") and "ynn_fusion_type" not in os.environ.g
 
 from absl import app, flags, logging  # noqa: E402
 
+from experiments.configs import default  # noqa: E402
 from so3jax import report  # noqa: E402
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A run directory written by experiments.run.", required=True)
@@ -27,7 +28,7 @@ def main(argv):
     del argv
     logging.set_verbosity(logging.WARNING)
     try:
-        result = report.evaluate_workdir(_WORKDIR.value, checkpoint=_CHECKPOINT.value)
+        result = report.evaluate_workdir(_WORKDIR.value, checkpoint=_CHECKPOINT.value, defaults=default.get_config())
     except (FileNotFoundError, ValueError) as error:
         raise app.UsageError(str(error)) from None
     print(f"{result['method']['label']} at step {result['checkpoint']['step']} ({result['checkpoint']['which']})")

@@ -40,24 +40,26 @@ ROW_LABELS = {
     "autoencoder": "autoencoder D(E(I_t)) (floor)",
 }
 
-_DEFAULTS = {  # fields of configs written before they existed
-    ("model", "dynamics"): "lie_poisson",
-    ("model", "unpool_with_ground_truth_indices"): False,
-    ("loss_weights", "latent_vector"): 1.0,
-}
 
+def load_config(workdir: pathlib.Path, defaults: ml_collections.ConfigDict | None = None) -> ml_collections.ConfigDict:
+    """The resolved config a run wrote to ``WORKDIR/config.json``.
 
-def load_config(workdir: pathlib.Path) -> ml_collections.ConfigDict:
-    """The resolved config a run wrote to ``WORKDIR/config.json``."""
+    Args:
+      workdir: the run directory.
+      defaults: a full config (``experiments/configs/default.py``) whose fields fill in
+        what an older run's config.json lacks; stored values always win.
+
+    Returns:
+      The config.
+    """
     path = workdir / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: is {workdir} a workdir written by experiments.run?")
-    config = ml_collections.ConfigDict(json.loads(path.read_text()))
-    for (section, field), value in _DEFAULTS.items():
-        if field not in config[section]:
-            config[section][field] = value
-    if "eval" not in config:
-        config.eval = ml_collections.ConfigDict({"first_scored_frame": 9, "horizon": 30})
+    stored = json.loads(path.read_text())
+    if defaults is None:
+        return ml_collections.ConfigDict(stored)
+    config = ml_collections.ConfigDict(defaults.to_dict())
+    config.update(stored)
     return config
 
 
@@ -70,6 +72,11 @@ def restore_variables(spec: model.ModelSpec, config, workdir: pathlib.Path, chec
     checkpoints = RunCheckpoints(workdir, keep=int(config.training.keep_checkpoints))
     try:
         state = checkpoints.restore(target, best=checkpoint == "best")
+    except (ValueError, KeyError, TypeError) as error:
+        raise ValueError(
+            f"the {checkpoint} checkpoint in {workdir / 'checkpoints'} does not match the model of its config.json "
+            f"(written by an older so3jax?): {str(error)[:300]}"
+        ) from error
     finally:
         checkpoints.close()
     return {"params": state.params, "batch_stats": state.batch_stats}, int(state.step)
@@ -254,13 +261,19 @@ def method_label(spec: model.ModelSpec, config) -> str:
 
 
 def evaluate_workdir(
-    workdir: str | pathlib.Path, *, checkpoint: str = "latest", show_progress: bool = True, chunk: int = 32
+    workdir: str | pathlib.Path,
+    *,
+    checkpoint: str = "latest",
+    defaults: ml_collections.ConfigDict | None = None,
+    show_progress: bool = True,
+    chunk: int = 32,
 ) -> dict:
     """Evaluates a trained run and writes ``eval.json`` and ``figures/`` into its workdir.
 
     Args:
       workdir: a directory written by ``experiments.run``.
       checkpoint: ``"latest"`` or ``"best"`` (lowest validation loss).
+      defaults: fills fields an older config.json lacks (`load_config`).
       show_progress: progress bars.
       chunk: trajectories per jitted call.
 
@@ -268,7 +281,7 @@ def evaluate_workdir(
       The contents of ``eval.json``.
     """
     workdir = pathlib.Path(workdir)
-    config = load_config(workdir)
+    config = load_config(workdir, defaults)
     dataset = data.load_dataset(config.dataset.path)
     splits = windows.split_trajectories(
         dataset.images.shape[0],

@@ -266,7 +266,14 @@ def _train(
     state = jax.jit(lambda: train_step.init_train_state(spec, optimizer, key=init_key), out_shardings=replicated)()
     checkpoints = RunCheckpoints(workdir, keep=loop.keep_checkpoints)
     if checkpoints.latest_step() is not None:
-        state = checkpoints.restore(state)
+        try:
+            state = checkpoints.restore(state)
+        except (ValueError, KeyError, TypeError) as error:
+            checkpoints.close()
+            raise ValueError(
+                f"cannot resume from {workdir / 'checkpoints'}: its state does not match this config's model "
+                f"(another config, or an older so3jax); use a fresh --workdir. {str(error)[:300]}"
+            ) from error
         logging.info("resumed from step %d in %s", int(_host(state.step)), workdir)
     start_step = int(_host(state.step))
 

@@ -177,3 +177,9 @@ def test_an_existing_dataset_is_reused_only_when_it_matches_the_config(tiny_data
     config.dataset.generation.num_frames = 20
     with pytest.raises(ValueError, match="num_frames=12 but config.dataset.generation.num_frames=20"):
         datasets.ensure_dataset(config, show_progress=False)
+
+
+def test_resuming_a_workdir_of_another_model_names_the_workdir(tiny_dataset, tmp_path):
+    train.train_and_evaluate(make_config(tiny_dataset, training__num_steps=2), tmp_path)
+    with pytest.raises(ValueError, match="cannot resume from .*checkpoints.*fresh --workdir"):
+        train.train_and_evaluate(make_config(tiny_dataset, model__dynamics="lstm"), tmp_path)
