@@ -17,7 +17,9 @@ import pathlib
 
 from absl import app, flags
 
-_WORKDIRS = flags.DEFINE_list("workdirs", None, "Run directories that hold an eval.json.", required=True)
+_WORKDIRS = flags.DEFINE_list(
+    "workdirs", None, "Run directories that hold an eval.json (comma-separated, or followed by more).", required=True
+)
 flags.DEFINE_alias("w", "workdirs")
 
 REFERENCE_ROWS = {
@@ -159,12 +161,18 @@ def latent_table(results: list[dict]) -> str:
 
 
 def main(argv):
-    del argv
+    # `--workdirs a,b` and `--workdirs a b c` both work: extra arguments are workdirs too.
     try:
-        results = [load(workdir) for workdir in _WORKDIRS.value]
+        results = [load(workdir) for workdir in _WORKDIRS.value + argv[1:]]
     except FileNotFoundError as error:
         raise app.UsageError(str(error)) from None
     protocol = results[0]["protocol"]
+    for result in results[1:]:
+        if result["protocol"]["scored_frames"] != protocol["scored_frames"]:
+            raise app.UsageError(
+                f"{result['workdir']} scored frames {result['protocol']['scored_frames']} but {results[0]['workdir']} "
+                f"scored {protocol['scored_frames']}: rows of one table must share the scored frames"
+            )
     print(
         f"Pixel MSE x 1e3 over the {protocol['horizon']}-step rollout, frames {protocol['scored_frames'][0]}.."
         f"{protocol['scored_frames'][1]} of each trajectory, mean ± std over trajectories.\n"
