@@ -309,7 +309,8 @@ def save_loss_curves(path, records: Sequence[Mapping]) -> Path:
       path: the file to write (a ``.png``).
       records: dicts as read from ``metrics.jsonl``, each with ``"step"`` and ``"split"``
         and numbers for some of `LOSS_KEYS`; other keys and list values are ignored, and
-        values that are not positive are left out of the log scale.
+        values that are not positive are left out of the log scale, and a loss that is
+        never positive gets no panel.
 
     Returns:
       The path written.
@@ -329,6 +330,10 @@ def save_loss_curves(path, records: Sequence[Mapping]) -> Path:
                     split_points.append((int(record["step"]), float(value)))
     if not points:
         raise ValueError(f"no record has a number for any of {LOSS_KEYS}")
+    # A term that is 0 throughout does not apply to this method (a baseline's momentum
+    # terms, the model's latent_vector): no panel, unless every term is like that.
+    applicable = {key: splits for key, splits in points.items() if any(splits.values())}
+    points = applicable or points
     columns = min(3, len(points))
     rows = math.ceil(len(points) / columns)
     figure = Figure(figsize=(4.2 * columns, 3.2 * rows), layout="constrained")

@@ -190,9 +190,12 @@ def test_loss_curves_plot_the_loss_keys_and_ignore_the_rest(tmp_path):
     single = figures.save_loss_curves(tmp_path / "single.png", total_only)
     single_with_lists = figures.save_loss_curves(tmp_path / "lists.png", with_lists)
     assert _size(single_with_lists) == _size(single)
-    # Four loss keys (total, ae, dyn, latent_rotation at zero) take more room than one.
-    assert _size(many)[1] > _size(single)[1]
-    assert sorted(entry.name for entry in tmp_path.iterdir()) == ["lists.png", "many.png", "single.png"]
+    # Three positive loss keys (total, ae, dyn) take more room than one; latent_rotation,
+    # 0 throughout, does not apply and gets no panel.
+    assert _size(many)[0] > _size(single)[0]
+    without_zero_term = [{k: v for k, v in r.items() if k != "latent_rotation"} for r in records]
+    assert _size(figures.save_loss_curves(tmp_path / "no_zero.png", without_zero_term)) == _size(many)
+    assert sorted(entry.name for entry in tmp_path.iterdir()) == ["lists.png", "many.png", "no_zero.png", "single.png"]
 
 
 def test_loss_curves_refuse_records_without_losses(tmp_path):
