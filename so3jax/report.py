@@ -17,6 +17,7 @@ import json
 import os
 import pathlib
 import tempfile
+import time
 
 import jax
 import ml_collections
@@ -294,14 +295,16 @@ def evaluate_workdir(
     protocol.check(dataset.images.shape[1], evaluate.CONDITIONING_FRAMES[spec.dynamics])
     variables, step = restore_variables(spec, config, workdir, checkpoint)
     mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
-    rows, results = {}, {}
+    rows, results, seconds = {}, {}, {}
     for split in ("train", "test"):
         if not len(splits[split]):
             continue
+        tick = time.perf_counter()
         results[split] = evaluate.evaluate_split(
             spec, variables, dataset.images[splits[split]], mean_image, protocol,
             chunk=chunk, description=f"evaluate {split}", show_progress=show_progress,
         )  # fmt: skip
+        seconds[split] = round(time.perf_counter() - tick, 2)  # compilation included
         rows[split] = {name: evaluate.summarise(errors) for name, errors in results[split].per_step_mse.items()}
     if "test" not in results:
         raise ValueError(f"{workdir}: the dataset's test split is empty (config.dataset.test_fraction)")
@@ -346,6 +349,7 @@ def evaluate_workdir(
             "scored_frames": [protocol.first_scored_frame, protocol.num_frames - 1],
             "mse_scale": evaluate.MSE_SCALE,
             "description": "pixel MSE x mse_scale; mean and std over trajectories of the mean over scored frames",
+            "seconds_per_split": seconds,
         },
         "pixel_mse": rows,
         "latent": latent,
