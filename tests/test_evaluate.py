@@ -178,3 +178,52 @@ def test_evaluating_a_directory_without_a_run_names_what_is_missing(tmp_path):
         cwd=REPO, capture_output=True, text=True,
     )  # fmt: skip
     assert result.returncode != 0 and "config.json not found" in result.stderr
+
+
+def test_latent_report_of_a_perfect_latent_in_another_frame_and_scale_matches_the_truth(x64):
+    # A latent that is the truth seen through constant rotations C (world) and B (body),
+    # with J learned as 3 B J B^T and time in frames: after alignment every figure must
+    # agree with the simulation (the units, the frame changes and the scale are right).
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation as ScipyRotation
+
+    from so3jax import dynamics, inertia, report, so3
+
+    dt, protocol = 1e-3, evaluate.Protocol(first_scored_frame=9, horizon=6)
+    inverse_inertia = np.array([[2.4, 0.1, 0.0], [0.1, 0.71, 0.05], [0.0, 0.05, 0.6]])
+    rng = np.random.default_rng(0)
+    rotations, momenta = [], []
+    for q0 in ScipyRotation.random(4, random_state=1).as_quat(scalar_first=True):
+        pi0 = rng.normal(size=3)
+        states = dynamics.rollout(
+            q0, 50 * pi0 / np.linalg.norm(pi0), inverse_inertia, dt, 14, solver="tsit5", rtol=1e-12, atol=1e-12
+        )
+        rotations.append(np.asarray(so3.quaternion_to_rotation(states.q)))
+        momenta.append(np.asarray(states.pi))
+    rotations, momenta = np.stack(rotations), np.stack(momenta)
+    dataset = SimpleNamespace(
+        rotations=rotations, angular_momentum=momenta, inverse_inertia=inverse_inertia, metadata={"dt": dt}
+    )
+    world, body = ScipyRotation.random(2, random_state=2).as_matrix()
+    learned = 3.0 * body @ np.linalg.inv(inverse_inertia) @ body.T
+    variables = {"params": {"inertia": inertia.params_from_spd(jnp.asarray(learned))}}
+    result = evaluate.SplitEvaluation(
+        per_step_mse={},
+        encoded_rotations=world @ rotations @ body.T,
+        predicted_rotations=None,
+        predicted_momenta=3.0 * dt * momenta[:, 7:] @ body.T,  # J_l Omega per frame = 3 dt B pi
+    )
+    latent, curves = report.latent_report(
+        model.ModelSpec(frame_dt=1.0), variables, dataset, np.arange(4), result, protocol
+    )
+    assert latent["alignment"]["residual_rad"] < 1e-6
+    np.testing.assert_allclose(latent["alignment"]["body_rotation"], body, atol=1e-6)
+    assert latent["inertia"]["max_relative_error"] < 1e-6 and max(latent["inertia"]["axis_angles_deg"]) < 1e-3
+    assert latent["speed_ratio"] == pytest.approx(1.0, abs=1e-9)
+    assert latent["momentum"]["predicted_relative_rms_error"] < 1e-6
+    # Two-frame rates are midpoint estimates: O(dt^2) from the mean of the end points.
+    assert latent["momentum"]["encoded_relative_rms_error"] < 2e-3
+    assert latent["momentum"]["encoded_energy_relative_std"] < 2e-3
+    np.testing.assert_allclose(curves["predicted_momenta"][7:], momenta[0, 7:], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(curves["predicted_energy"][7:], curves["true_energy"][7:], rtol=1e-6)
