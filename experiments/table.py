@@ -4,8 +4,9 @@
 
 Table 1 (the paper's "pixel MSE over a 30 step unroll", x 1e3, mean +- std over
 trajectories) groups runs by dataset, with the reference rows of each dataset ("repeat
-last frame", "mean training image", and the autoencoder's own reconstruction as a floor)
-and each run's budget. The ablation table sets each model run beside its run without
+last frame", "mean training image"), each run's budget, and its autoencoder floor (the
+test MSE of ``D(E(I_t))`` on the scored frames: what a perfect latent prediction through
+that run's decoder would score). The ablation table sets each model run beside its run without
 L_dyn. A per-horizon table shows the test error at a few horizons, and the latent table
 the learned inertia and latent speed. Rows that use the paper's leaky decoder are marked
 with a dagger: their frames are unpooled with the ground truth's pooling indices, so they
@@ -25,7 +26,6 @@ flags.DEFINE_alias("w", "workdirs")
 REFERENCE_ROWS = {
     "repeat_last_frame": "repeat last conditioning frame (reference)",
     "mean_training_image": "mean training image (reference)",
-    "autoencoder": "autoencoder D(E(I_t)) of the true frame (floor, not a prediction)",
 }
 HORIZONS = (1, 5, 10, 20, 30)
 LEAK_MARK = " †"
@@ -77,21 +77,22 @@ def _rows(results: list[dict]) -> list[str]:
             mse = result["pixel_mse"]
             lines.append(
                 f"| {name} | {label(result)} | {cell(mse.get('train', {}).get('prediction'))} | "
-                f"{cell(mse['test']['prediction'])} | {result['method']['dynamics_parameter_count']} | "
+                f"{cell(mse['test']['prediction'])} | {mse['test']['autoencoder']['mean']:.2f} | "
+                f"{result['method']['dynamics_parameter_count']} | "
                 f"{result['method']['conditioning_frames']} | {budget(result)} | `{result['workdir']}` |"
             )
         reference = group[0]["pixel_mse"]
         for key, text in REFERENCE_ROWS.items():
             train_row = reference.get("train", {}).get(key)
-            lines.append(f"| {name} | {text} | {cell(train_row)} | {cell(reference['test'][key])} | – | – | – | |")
+            lines.append(f"| {name} | {text} | {cell(train_row)} | {cell(reference['test'][key])} | – | – | – | – | |")
     return lines
 
 
 def table_1(results: list[dict]) -> str:
     """Pixel MSE of every run, with the reference rows of each dataset."""
     header = [
-        "| Dataset | Method | Train | Test | Dynamics params | Conditioning frames | Budget | Workdir |",
-        "|---|---|---|---|---|---|---|---|",
+        "| Dataset | Method | Train | Test | AE floor (test) | Dynamics params | Conditioning frames | Budget | Workdir |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     return "\n".join(header + _rows(results))
 
