@@ -31,7 +31,11 @@ def main(argv):
         result = report.evaluate_workdir(_WORKDIR.value, checkpoint=_CHECKPOINT.value, defaults=default.get_config())
     except (FileNotFoundError, ValueError) as error:
         raise app.UsageError(str(error)) from None
-    print(f"{result['method']['label']} at step {result['checkpoint']['step']} ({result['checkpoint']['which']})")
+    method = result["method"]
+    print(
+        f"{method['label']} at step {result['checkpoint']['step']} ({result['checkpoint']['which']}); "
+        f"{method['dynamics_parameter_count']} dynamics parameters, {method['conditioning_frames']} conditioning frames"
+    )
     for split, rows in result["pixel_mse"].items():
         cells = ", ".join(f"{name} {row['mean']:.2f} +- {row['std']:.2f}" for name, row in rows.items())
         print(f"  {split} pixel MSE x1e3 over frames {result['protocol']['scored_frames']}: {cells}")

@@ -132,7 +132,7 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     )
     assert len(inertia["axis_angles_deg"]) == 3
     assert "momentum" in result["latent"] and result["latent"]["true_rad_per_frame"] > 0
-    assert "Ours (Lie-Poisson) at step 8" in stdout
+    assert "Ours (Lie-Poisson) at step 8 (latest); 6 dynamics parameters, 2 conditioning frames" in stdout
 
 
 def test_every_figure_is_a_valid_non_empty_image(evaluated_workdir):

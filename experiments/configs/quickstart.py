@@ -1,10 +1,12 @@
 """A CPU-sized run that shows the autoencoder learning: what `make run` does.
 
     python -m experiments.run --config=experiments/configs/quickstart.py --workdir=runs/quickstart
+    python -m experiments.evaluate --workdir=runs/quickstart
 
 Generates 200 uniform-prism trajectories x 100 frames (a few seconds), then trains
 QUICKSTART_STEPS steps at batch 32 on 2 CPU cores (8-10 minutes) and prints the
-reconstruction MSE of the val and test trajectories next to the mean-image MSE.
+reconstruction MSE of the val and test trajectories next to the mean-image MSE; `make
+run` then evaluates the 30-step rollouts and writes the figures.
 Measured (2026-12-13, BUILD_NOTES.md): test reconstruction MSE 0.029 against 0.060 for
 the mean training image; the encoded latent turns 0.068 rad a frame (truth 0.066); the
 inertia has barely left its isotropic start. Departures from the paper's recipe,
