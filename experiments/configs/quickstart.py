@@ -7,9 +7,10 @@ Generates 200 uniform-prism trajectories x 100 frames (a few seconds), then trai
 QUICKSTART_STEPS steps at batch 32 on 2 CPU cores (8-10 minutes) and prints the
 reconstruction MSE of the val and test trajectories next to the mean-image MSE; `make
 run` then evaluates the 30-step rollouts and writes the figures.
-Measured (2026-12-13, BUILD_NOTES.md): test reconstruction MSE 0.029 against 0.060 for
-the mean training image; the encoded latent turns 0.068 rad a frame (truth 0.066); the
-inertia has barely left its isotropic start. Departures from the paper's recipe,
+Measured (2026-12-14, BUILD_NOTES.md): test reconstruction MSE 0.031 against 0.060 for
+the mean training image; 30-step rollout MSE x 1e3 60.8 against 81.7 for repeating the
+last frame; the encoded latent turns 0.075 rad a frame (truth 0.069); the inertia has
+barely left its isotropic start. Departures from the paper's recipe,
 each chosen because it made the first minutes of learning visible on a CPU (see
 BUILD_NOTES.md, "Model and training"): the faster "upsample" decoder, time measured in
 frames (so pi and the energy are O(0.1-1), not O(100-1e4), and do not swamp the image
