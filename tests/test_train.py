@@ -92,6 +92,9 @@ def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_pat
         train.train_and_evaluate(make_config(tiny_dataset), tmp_path)
     # The last good checkpoint is untouched and nothing later was written.
     assert sorted(p.name for p in (tmp_path / "checkpoints" / "latest").iterdir() if p.name.isdigit()) == ["4"]
+    # Resuming this workdir with another model's config names the workdir (no orbax trace).
+    with pytest.raises(ValueError, match="cannot resume from .*checkpoints.*fresh --workdir"):
+        train.train_and_evaluate(make_config(tiny_dataset, model__dynamics="lstm"), tmp_path)
 
 
 @pytest.mark.parametrize(
@@ -177,9 +180,3 @@ def test_an_existing_dataset_is_reused_only_when_it_matches_the_config(tiny_data
     config.dataset.generation.num_frames = 20
     with pytest.raises(ValueError, match="num_frames=12 but config.dataset.generation.num_frames=20"):
         datasets.ensure_dataset(config, show_progress=False)
-
-
-def test_resuming_a_workdir_of_another_model_names_the_workdir(tiny_dataset, tmp_path):
-    train.train_and_evaluate(make_config(tiny_dataset, training__num_steps=2), tmp_path)
-    with pytest.raises(ValueError, match="cannot resume from .*checkpoints.*fresh --workdir"):
-        train.train_and_evaluate(make_config(tiny_dataset, model__dynamics="lstm"), tmp_path)
