@@ -39,9 +39,10 @@ def orthogonal_procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     return nearest_rotation(target.T @ source)
 
 
-def _body_increments(rotations: np.ndarray) -> np.ndarray:
+def body_increments(rotations: np.ndarray) -> np.ndarray:
+    """``log(R_t^T R_{t+1})`` of ``(N, T, 3, 3)`` rotations: ``(N, T-1, 3)`` body-frame rotation vectors."""
     relative = np.swapaxes(rotations[:, :-1], -1, -2) @ rotations[:, 1:]
-    return ScipyRotation.from_matrix(relative.reshape(-1, 3, 3)).as_rotvec()
+    return ScipyRotation.from_matrix(relative.reshape(-1, 3, 3)).as_rotvec().reshape(*relative.shape[:2], 3)
 
 
 class FrameAlignment(NamedTuple):
@@ -79,7 +80,7 @@ def align_latent_frame(encoded: np.ndarray, true: np.ndarray, *, iterations: int
     if encoded.shape != true.shape or encoded.shape[-2:] != (3, 3) or encoded.ndim != 4 or encoded.shape[1] < 2:
         raise ValueError(f"encoded and true must both be (N, T>=2, 3, 3), got {encoded.shape} and {true.shape}")
     flat_encoded, flat_true = encoded.reshape(-1, 3, 3), true.reshape(-1, 3, 3)
-    body = orthogonal_procrustes(_body_increments(true), _body_increments(encoded))
+    body = orthogonal_procrustes(body_increments(true).reshape(-1, 3), body_increments(encoded).reshape(-1, 3))
     for _ in range(iterations):
         world = nearest_rotation(np.einsum("nij,jk,nlk->il", flat_encoded, body, flat_true))
         body = nearest_rotation(np.einsum("nji,jk,nkl->il", flat_true, world.T, flat_encoded).T)

@@ -108,11 +108,7 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
     first, horizon = protocol.first_scored_frame, protocol.horizon
     frames = frames[: protocol.num_frames]
     params = variables["params"]
-    masks = None
-    if spec.unpool_with_ground_truth_indices:
-        (encoded, masks), _ = model.encode(spec, variables, frames, train=False, return_pool_masks=True)
-    else:
-        encoded, _ = model.encode(spec, variables, frames, train=False)
+    encoded, masks, _ = model.encode_for_decoding(spec, variables, frames)
     momenta = jnp.zeros((horizon + 2, 3), frames.dtype)
     if spec.dynamics == "lie_poisson":
         inertia_tensor = inertia.spd_from_params(params["inertia"])
@@ -243,10 +239,7 @@ def summarise(per_step_mse: np.ndarray) -> dict:
 
 def _trajectory_reconstruction_mse(spec: model.ModelSpec, variables, frames: jax.Array) -> jax.Array:
     """Per-frame MSE of ``D(E(I_t))`` for one trajectory ``(T, H, W, 3)`` in [0, 1]."""
-    if spec.unpool_with_ground_truth_indices:
-        (rotations, masks), _ = model.encode(spec, variables, frames, train=False, return_pool_masks=True)
-    else:
-        (rotations, _), masks = model.encode(spec, variables, frames, train=False), None
+    rotations, masks, _ = model.encode_for_decoding(spec, variables, frames)
     decoded, _ = model.decode(spec, variables, rotations, train=False, pool_masks=masks)
     return frame_mse(decoded, frames)
 

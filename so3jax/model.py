@@ -198,6 +198,19 @@ def encode(
     return ((rotations, masks), stats) if return_pool_masks else (rotations, stats)
 
 
+def encode_for_decoding(spec: ModelSpec, variables: Variables, images, *, train: bool = False):
+    """`encode`, plus the pool masks the decoder needs: only the leaky decoder's, else None.
+
+    Returns:
+      ``((n, 3, 3) rotations, masks or None, updated encoder batch_stats)``.
+    """
+    if spec.unpool_with_ground_truth_indices:
+        (rotations, masks), stats = encode(spec, variables, images, train=train, return_pool_masks=True)
+        return rotations, masks, stats
+    rotations, stats = encode(spec, variables, images, train=train)
+    return rotations, None, stats
+
+
 def decode(
     spec: ModelSpec,
     variables: Variables,
@@ -265,11 +278,7 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
         raise ValueError(f"windows need at least 3 frames (2 to condition, 1 to predict), got {tau}")
     params = variables["params"]
     frames = windows.reshape(batch * tau, *windows.shape[2:])
-    leaky = spec.unpool_with_ground_truth_indices
-    if leaky:
-        (encoded, masks), encoder_stats = encode(spec, variables, frames, train=train, return_pool_masks=True)
-    else:
-        encoded, encoder_stats = encode(spec, variables, frames, train=train)
+    encoded, masks, encoder_stats = encode_for_decoding(spec, variables, frames, train=train)
     encoded = encoded.reshape(batch, tau, 3, 3)
     fields = {}
     if spec.dynamics == "lie_poisson":
@@ -296,7 +305,7 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
     # One decoder call for reconstructions and predictions: one set of batch statistics.
     to_decode = jnp.concatenate([encoded.reshape(-1, 3, 3), predicted[:, 1:].reshape(-1, 3, 3)], axis=0)
     decode_masks = None
-    if leaky:
+    if masks is not None:
         # The leak: predicted frame t is unpooled with the indices of ground-truth frame t.
         def with_predicted_steps(mask):
             steps = mask.reshape(batch, tau, *mask.shape[1:])[:, 1:].reshape(-1, *mask.shape[1:])

@@ -22,7 +22,6 @@ import time
 import jax
 import ml_collections
 import numpy as np
-from scipy.spatial.transform import Rotation as ScipyRotation
 
 from so3jax import alignment, baselines, data, evaluate, figures, model, train, train_step, windows
 from so3jax.checkpoints import RunCheckpoints
@@ -102,16 +101,6 @@ def _training_minutes(records: list[dict]) -> float:
     return minutes
 
 
-def _rotation_speeds(rotations: np.ndarray) -> np.ndarray:
-    relative = np.swapaxes(rotations[:, :-1], -1, -2) @ rotations[:, 1:]
-    return ScipyRotation.from_matrix(relative.reshape(-1, 3, 3)).magnitude().reshape(relative.shape[:2])
-
-
-def _body_rates(rotations: np.ndarray, dt: float) -> np.ndarray:
-    relative = np.swapaxes(rotations[:, :-1], -1, -2) @ rotations[:, 1:]
-    return ScipyRotation.from_matrix(relative.reshape(-1, 3, 3)).as_rotvec().reshape(*relative.shape[:2], 3) / dt
-
-
 def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEvaluation, protocol) -> tuple:
     """The interpretability figures of the test split (module docstring for units).
 
@@ -123,7 +112,9 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
     true_rotations = np.asarray(dataset.rotations[test_index][:, : protocol.num_frames], np.float64)
     encoded = result.encoded_rotations.astype(np.float64)
     frame_alignment = alignment.align_latent_frame(encoded, true_rotations)
-    encoded_speed, true_speed = _rotation_speeds(encoded).mean(), _rotation_speeds(true_rotations).mean()
+    encoded_increments = alignment.body_increments(encoded)
+    encoded_speed = np.linalg.norm(encoded_increments, axis=-1).mean()
+    true_speed = np.linalg.norm(alignment.body_increments(true_rotations), axis=-1).mean()
     report = {
         "alignment": {
             "world_rotation": frame_alignment.world.tolist(),
@@ -152,7 +143,7 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
     aligned_inertia = scale * body.T @ learned @ body
     true_momenta = np.asarray(dataset.angular_momentum[test_index][:, : protocol.num_frames], np.float64)
     # Two-frame rates are midpoint rates: compare with the mean of the end-point momenta.
-    encoded_momenta = _body_rates(encoded, dt) @ body @ aligned_inertia.T
+    encoded_momenta = encoded_increments / dt @ body @ aligned_inertia.T
     midpoint_truth = 0.5 * (true_momenta[:, :-1] + true_momenta[:, 1:])
     predicted_momenta = scale * (spec.frame_dt / dt) * result.predicted_momenta.astype(np.float64) @ body
     predicted_truth = true_momenta[:, first - 2 :]
