@@ -22,10 +22,11 @@ import numpy as np
 from absl import app, flags
 
 from so3jax import model, train_step
+from so3jax.networks import DECODER_KINDS
 
 _BATCH_SIZES = flags.DEFINE_list("batch_sizes", ["256", "32"], "batch sizes to time")
 _SEQ_LEN = flags.DEFINE_integer("seq_len", 10, "window length")
-_DECODER_KIND = flags.DEFINE_enum("decoder_kind", "mirror", ["mirror", "upsample"], "decoder variant")
+_DECODER_KIND = flags.DEFINE_enum("decoder_kind", "mirror", list(DECODER_KINDS), "decoder variant")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "timed steps per batch size")
 _CONV_IMPL = flags.DEFINE_enum("conv_impl", "xla", ["xla", "matmul_vjp"], "so3jax.layers convolution implementation")
 _CHUNK = flags.DEFINE_integer("conv_chunk_size", 0, "images per chunk of the convolution blocks (0: none)")

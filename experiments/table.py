@@ -1,6 +1,7 @@
 """Prints the paper's tables as Markdown from eval.json files.
 
     python -m experiments.table --workdirs runs/prism_cpu/model runs/prism_cpu/lstm ...
+    python -m experiments.table --split=val --workdirs ...   (to choose a recipe on)
 
 Table 1 (the paper's "pixel MSE over a 30 step unroll", x 1e3, mean +- std over
 trajectories) groups runs by dataset, with the reference rows of each dataset ("repeat
@@ -22,6 +23,9 @@ _WORKDIRS = flags.DEFINE_list(
     "workdirs", None, "Run directories that hold an eval.json (comma-separated, or followed by more).", required=True
 )
 flags.DEFINE_alias("w", "workdirs")
+_SPLIT = flags.DEFINE_enum(
+    "split", "test", ["test", "val"], "The split of the tables: 'val' is what recipes and variants are chosen on."
+)
 
 REFERENCE_ROWS = {
     "repeat_last_frame": "repeat last conditioning frame (reference)",
@@ -67,7 +71,15 @@ def dataset_name(result: dict) -> str:
     return f"{d['preset']} ({d['num_trajectories']} traj.)"
 
 
-def _rows(results: list[dict]) -> list[str]:
+def latent_of(result: dict, split: str) -> dict:
+    """The latent report of a split (``latent`` is the test split's)."""
+    latent = result["latent"] if split == "test" else result.get("latent_val")
+    if latent is None:
+        raise ValueError(f"{result['workdir']}/eval.json has no {split} latent report: re-run experiments.evaluate")
+    return latent
+
+
+def _rows(results: list[dict], split: str) -> list[str]:
     lines = []
     by_dataset: dict[str, list[dict]] = {}
     for result in results:
@@ -77,40 +89,51 @@ def _rows(results: list[dict]) -> list[str]:
             mse = result["pixel_mse"]
             lines.append(
                 f"| {name} | {label(result)} | {cell(mse.get('train', {}).get('prediction'))} | "
-                f"{cell(mse['test']['prediction'])} | {mse['test']['autoencoder']['mean']:.2f} | "
+                f"{cell(mse[split]['prediction'])} | {mse[split]['autoencoder']['mean']:.2f} | "
                 f"{result['method']['dynamics_parameter_count']} | "
                 f"{result['method']['conditioning_frames']} | {budget(result)} | `{result['workdir']}` |"
             )
         reference = group[0]["pixel_mse"]
         for key, text in REFERENCE_ROWS.items():
             train_row = reference.get("train", {}).get(key)
-            lines.append(f"| {name} | {text} | {cell(train_row)} | {cell(reference['test'][key])} | – | – | – | – | |")
+            lines.append(f"| {name} | {text} | {cell(train_row)} | {cell(reference[split][key])} | – | – | – | – | |")
     return lines
 
 
-def table_1(results: list[dict]) -> str:
+def _check_split(results: list[dict], split: str) -> None:
+    for result in results:
+        if split not in result["pixel_mse"]:
+            raise ValueError(f"{result['workdir']}/eval.json has no {split} split: re-run experiments.evaluate")
+
+
+def table_1(results: list[dict], split: str = "test") -> str:
     """Pixel MSE of every run, with the reference rows of each dataset."""
+    _check_split(results, split)
+    name = split.capitalize()
     header = [
-        "| Dataset | Method | Train | Test | AE floor (test) | Dynamics params | Conditioning frames | Budget | Workdir |",
+        f"| Dataset | Method | Train | {name} | AE floor ({split}) | Dynamics params | Conditioning frames | Budget "
+        "| Workdir |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    return "\n".join(header + _rows(results))
+    return "\n".join(header + _rows(results, split))
 
 
-def ablation_table(results: list[dict]) -> str:
+def ablation_table(results: list[dict], split: str = "test") -> str:
     """The Lie-Poisson runs with and without L_dyn (leak-free runs only)."""
+    _check_split(results, split)
     chosen = [r for r in results if r["method"]["dynamics"] == "lie_poisson" and not r["method"]["leaky_decoder"]]
-    header = ["| Dataset | Method | Train | Test | Budget |", "|---|---|---|---|---|"]
+    header = [f"| Dataset | Method | Train | {split.capitalize()} | Budget |", "|---|---|---|---|---|"]
     lines = [
         f"| {dataset_name(r)} | {label(r)} | {cell(r['pixel_mse'].get('train', {}).get('prediction'))} | "
-        f"{cell(r['pixel_mse']['test']['prediction'])} | {budget(r)} |"
+        f"{cell(r['pixel_mse'][split]['prediction'])} | {budget(r)} |"
         for r in sorted(chosen, key=lambda r: (dataset_name(r), r["method"]["without_dynamics_loss"]))
     ]
     return "\n".join(header + lines)
 
 
-def horizon_table(results: list[dict]) -> str:
-    """Test pixel MSE (x 1e3) at a few horizons, after each dataset's reference rows."""
+def horizon_table(results: list[dict], split: str = "test") -> str:
+    """Pixel MSE (x 1e3) at a few horizons, after each dataset's reference rows."""
+    _check_split(results, split)
     horizons = [h for h in HORIZONS if h <= results[0]["protocol"]["horizon"]]
     header = [
         "| Dataset | Method | " + " | ".join(f"step {h}" for h in horizons) + " |",
@@ -123,18 +146,18 @@ def horizon_table(results: list[dict]) -> str:
     lines, seen = [], set()
     for result in results:
         name = dataset_name(result)
-        lines.append(line(name, label(result), result["pixel_mse"]["test"]["prediction"]))
+        lines.append(line(name, label(result), result["pixel_mse"][split]["prediction"]))
     for result in results:
         name = dataset_name(result)
         if name not in seen:
             seen.add(name)
             for key in ("repeat_last_frame", "mean_training_image"):
-                lines.append(line(name, REFERENCE_ROWS[key], result["pixel_mse"]["test"][key]))
+                lines.append(line(name, REFERENCE_ROWS[key], result["pixel_mse"][split][key]))
     return "\n".join(header + lines)
 
 
-def latent_table(results: list[dict]) -> str:
-    """Learned vs true normalised moments and the latent speed of each run (test split)."""
+def latent_table(results: list[dict], split: str = "test") -> str:
+    """Learned vs true normalised moments and the latent speed of each run."""
     header = [
         "| Dataset | Method | Normalised moments (learned) | (true) | Max rel. error | Axis angles (deg) "
         "| Latent rad/frame (true) | Frame-alignment residual (rad) |",
@@ -142,7 +165,7 @@ def latent_table(results: list[dict]) -> str:
     ]
     lines = []
     for r in results:
-        latent = r["latent"]
+        latent = latent_of(r, split)
         inertia = latent.get("inertia")
 
         def numbers(values):
@@ -178,10 +201,17 @@ def main(argv):
         f"Pixel MSE x 1e3 over the {protocol['horizon']}-step rollout, frames {protocol['scored_frames'][0]}.."
         f"{protocol['scored_frames'][1]} of each trajectory, mean ± std over trajectories.\n"
     )
-    print("Table 1: prediction\n\n" + table_1(results) + "\n")
-    print("Ablation: without L_dyn\n\n" + ablation_table(results) + "\n")
-    print("Test error per predicted step\n\n" + horizon_table(results) + "\n")
-    print("Latent space (test split)\n\n" + latent_table(results) + "\n")
+    split = _SPLIT.value
+    try:
+        tables = (
+            f"Table 1: prediction ({split} split)\n\n" + table_1(results, split),
+            f"Ablation: without L_dyn ({split} split)\n\n" + ablation_table(results, split),
+            f"Error per predicted step ({split} split)\n\n" + horizon_table(results, split),
+            f"Latent space ({split} split)\n\n" + latent_table(results, split),
+        )
+    except ValueError as error:
+        raise app.UsageError(str(error)) from None
+    print("\n\n".join(tables) + "\n")
     if any(r["method"]["leaky_decoder"] for r in results):
         print(LEAK_NOTE)
 

@@ -56,7 +56,8 @@ class ModelSpec:
 
     Attributes:
       image_size: side of the square frames.
-      decoder_kind: ``"mirror"`` (the paper's shapes) or ``"upsample"``.
+      decoder_kind: ``"mirror"`` (the paper's shapes), ``"upsample"`` or ``"ray"`` (a
+        per-pixel MLP on body-frame rays, `so3jax.networks`).
       frame_dt: time between frames in the model's time unit (``1e-3`` in seconds as the
         paper, or ``1.0`` when time is measured in frames).
       solver: ``so3jax.dynamics.rollout`` solver.
@@ -67,6 +68,8 @@ class ModelSpec:
       dynamics: ``"lie_poisson"`` (the model), or the baselines ``"lstm"`` and ``"neural_ode"``.
       unpool_with_ground_truth_indices: the paper's leaky decoder (module docstring);
         never a default, needs ``decoder_kind="mirror"``.
+      ray_decoder_width: hidden units a layer of the ray decoder.
+      ray_decoder_depth: hidden layers of the ray decoder.
     """
 
     image_size: int = 28
@@ -79,6 +82,8 @@ class ModelSpec:
     conv_chunk_size: int = 0
     dynamics: str = "lie_poisson"
     unpool_with_ground_truth_indices: bool = False
+    ray_decoder_width: int = 64
+    ray_decoder_depth: int = 3
 
     def __post_init__(self):
         if self.dynamics not in DYNAMICS_PARAMS:
@@ -121,8 +126,9 @@ def networks(spec: ModelSpec) -> tuple[Encoder, Decoder]:
     """The encoder and decoder modules of a model spec."""
     encoder = Encoder(conv_impl=spec.conv_impl, pool_impl=spec.pool_impl, chunk_size=spec.conv_chunk_size)
     decoder = Decoder(
-        image_size=spec.image_size, kind=spec.decoder_kind, conv_impl=spec.conv_impl, chunk_size=spec.conv_chunk_size
-    )
+        image_size=spec.image_size, kind=spec.decoder_kind, conv_impl=spec.conv_impl, chunk_size=spec.conv_chunk_size,
+        ray_width=spec.ray_decoder_width, ray_depth=spec.ray_decoder_depth,
+    )  # fmt: skip
     return encoder, decoder
 
 
@@ -154,7 +160,11 @@ def init_variables(spec: ModelSpec, *, key: jax.Array) -> Variables:
             "decoder": decoder_variables["params"],
             DYNAMICS_PARAMS[spec.dynamics]: dynamics_params,
         },
-        "batch_stats": {"encoder": encoder_variables["batch_stats"], "decoder": decoder_variables["batch_stats"]},
+        # The ray decoder has no batch norm: an empty collection keeps the tree's shape.
+        "batch_stats": {
+            "encoder": encoder_variables["batch_stats"],
+            "decoder": decoder_variables.get("batch_stats", {}),
+        },
     }
 
 
@@ -162,7 +172,7 @@ def _apply(module, params, batch_stats, inputs, train: bool, **kwargs):
     variables = {"params": params, "batch_stats": batch_stats}
     if train:
         outputs, updates = module.apply(variables, inputs, train=True, mutable=["batch_stats"], **kwargs)
-        return outputs, updates["batch_stats"]
+        return outputs, updates.get("batch_stats", {})
     return module.apply(variables, inputs, train=False, **kwargs), batch_stats
 
 

@@ -17,6 +17,16 @@ Shapes at 28 x 28 (valid 3x3 convolutions): 28 -> 26 -> 24 -> pool 12 -> 10 -> 8
 flatten 32 * 4 * 4 = 512. Any ``H = W`` with ``H % 4 == 0`` works (32 -> 5 x 5, 64 -> 13 x 13);
 the "mirror" decoder inverts those shapes exactly, the "upsample" decoder starts at
 ``H / 4`` and uses SAME convolutions (faster on CPU, see BUILD_NOTES.md).
+
+The "ray" decoder (not the paper's; an option for issue 5) is a per-pixel MLP on the
+pixel's viewing ray written in the body frame (`body_frame_rays`): the same network,
+applied at every pixel, maps the ray's point ``R^T (x, y, 0)`` and the view axis
+``R^T e_z`` to a colour. A fixed camera and light seeing a rigid body make every pixel
+exactly such a function (the perspective ray through ``(x, y)`` and the light along the
+view axis are both fixed combinations of those two vectors), so the decoder can
+represent the renderer itself and nothing that is not rigid. It also inherits the
+renderer's symmetry: rolling ``R`` by 90 degrees about the view axis rotates the decoded
+image by 90 degrees, exactly (tested).
 """
 
 from typing import Literal
@@ -26,12 +36,14 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from so3jax import so3
 from so3jax.layers import Conv3x3, ConvImpl, MaxPool2x2, PoolImpl, max_pool_argmax_mask
 
 Images = Float[Array, "batch height width 3"]
 Latents = Float[Array, "batch 6"]
 
-DecoderKind = Literal["mirror", "upsample"]
+DecoderKind = Literal["mirror", "upsample", "ray"]
+DECODER_KINDS = ("mirror", "upsample", "ray")
 
 
 def encoder_feature_size(image_size: int) -> int:
@@ -100,6 +112,52 @@ class _MirrorDecoderBlock(nn.Module):
         x = nn.elu(x if mask is None else x * mask)
         x = nn.elu(Conv3x3(self.features[0], "FULL", impl=self.conv_impl)(x))
         return carry, Conv3x3(self.features[1], "FULL", impl=self.conv_impl)(x)
+
+
+def pixel_coordinates(image_size: int) -> Float[Array, "h w 2"]:
+    """``(x, y)`` of each pixel centre in [-1, 1]: x to the image's right, y up (row 0 on top)."""
+    centres = (2.0 * jnp.arange(image_size) + 1.0) / image_size - 1.0
+    x, y = jnp.meshgrid(centres, -centres, indexing="xy")
+    return jnp.stack([x, y], axis=-1)
+
+
+def body_frame_rays(rotations: Float[Array, "n 3 3"], image_size: int) -> tuple[jax.Array, jax.Array]:
+    """Each pixel's viewing ray in the body frame of ``R`` (body -> camera/world).
+
+    The camera frame is the world's (BUILD_NOTES.md, "Scene and frame convention"):
+    image right = +x, image up = +y, the camera on +z looking down -z.
+
+    Args:
+      rotations: ``(n, 3, 3)`` body-to-world rotations.
+      image_size: side of the image.
+
+    Returns:
+      ``(points, axes)``, both ``(n, H, W, 3)``: ``R^T (x, y, 0)`` for the pixel's
+      ``(x, y)`` of `pixel_coordinates`, and the view axis ``R^T e_z`` (the same at every
+      pixel). The perspective ray through the pixel is ``{c R^T e_z + s (k R^T (x, y, 0)
+      - R^T e_z)}`` for the camera's constants ``c`` and ``k``.
+    """
+    coordinates = pixel_coordinates(image_size)
+    rows = rotations[:, None, None]  # R^T v = sum_i v_i R[i, :]
+    points = coordinates[..., 0:1] * rows[..., 0, :] + coordinates[..., 1:2] * rows[..., 1, :]
+    axes = jnp.broadcast_to(rows[..., 2, :], points.shape)
+    return points, axes
+
+
+class _RayBlock(nn.Module):
+    """The "ray" decoder's per-pixel MLP (module docstring); per-example, so it may chunk."""
+
+    image_size: int
+    width: int
+    depth: int
+
+    @nn.compact
+    def __call__(self, carry, latents):
+        rotations = so3.gram_schmidt(latents[..., :3], latents[..., 3:])
+        x = jnp.concatenate(body_frame_rays(rotations, self.image_size), axis=-1)
+        for _ in range(self.depth):
+            x = nn.elu(nn.Dense(self.width)(x))
+        return carry, nn.Dense(3)(x)
 
 
 def _per_example(block: type[nn.Module], x: jax.Array, chunk_size: int, name: str, **fields) -> jax.Array:
@@ -178,15 +236,20 @@ class Decoder(nn.Module):
       image_size: side of the output image.
       kind: ``"mirror"`` inverts the encoder's shapes (nearest upsampling in place of
         max-unpooling, stride-1 transposed convolutions as full-padding convolutions);
-        ``"upsample"`` starts at ``image_size / 4`` with SAME convolutions.
+        ``"upsample"`` starts at ``image_size / 4`` with SAME convolutions; ``"ray"`` is
+        the per-pixel MLP on body-frame rays (module docstring).
       conv_impl: how the 3x3 convolutions are computed, as in `Encoder`.
-      chunk_size: as in `Encoder` (the mirror decoder's convolution blocks).
+      chunk_size: as in `Encoder` (the mirror and ray decoders' per-example blocks).
+      ray_width: hidden units of each layer of the ray decoder.
+      ray_depth: hidden layers of the ray decoder.
     """
 
     image_size: int = 28
     kind: DecoderKind = "mirror"
     conv_impl: ConvImpl = "xla"
     chunk_size: int = 0
+    ray_width: int = 64
+    ray_depth: int = 3
 
     @nn.compact
     def __call__(self, latents: Latents, *, train: bool, pool_masks=None) -> Images:
@@ -204,6 +267,10 @@ class Decoder(nn.Module):
         """
         if pool_masks is not None and self.kind != "mirror":
             raise ValueError(f"max-unpooling with pool masks needs the 'mirror' decoder, got kind {self.kind!r}")
+
+        if self.kind == "ray":
+            fields = dict(image_size=self.image_size, width=self.ray_width, depth=self.ray_depth)
+            return nn.sigmoid(_per_example(_RayBlock, latents, self.chunk_size, "rays", **fields))
 
         def conv(features, padding):
             return Conv3x3(features, padding, impl=self.conv_impl)
@@ -233,5 +300,5 @@ class Decoder(nn.Module):
             x = nn.elu(conv(16, "SAME")(_upsample_nearest_2x(x)))
             x = conv(3, "SAME")(nn.elu(conv(16, "SAME")(x)))
         else:
-            raise ValueError(f"decoder kind must be 'mirror' or 'upsample', got {self.kind!r}")
+            raise ValueError(f"decoder kind must be one of {DECODER_KINDS}, got {self.kind!r}")
         return nn.sigmoid(x)

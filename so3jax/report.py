@@ -2,11 +2,13 @@
 
 The boundary between a run directory (``config.json``, checkpoints, ``metrics.jsonl``)
 and the plain functions of `so3jax.evaluate`, `so3jax.alignment` and `so3jax.figures`.
-`evaluate_workdir` restores a checkpoint, scores the train and test splits with the
-protocol of `so3jax.evaluate` (the docstring there says exactly which frames condition
-and which are scored), reads the latent against the truth on the test split (frame
-alignment, latent speed, and for the Lie-Poisson model the inertia, momenta and energy),
-and writes ``WORKDIR/eval.json`` and ``WORKDIR/figures/``.
+`evaluate_workdir` restores a checkpoint, scores the train, validation and test splits
+with the protocol of `so3jax.evaluate` (the docstring there says exactly which frames
+condition and which are scored), reads the latent against the truth on the test split
+(``latent``: frame alignment, latent speed, and for the Lie-Poisson model the inertia,
+momenta and energy) and on the validation split (``latent_val``, the same keys: what
+recipes and variants are chosen on), and writes ``WORKDIR/eval.json`` and
+``WORKDIR/figures/`` (figures from the test split).
 
 Units of the momentum and energy figures: the true body frame and the dataset's seconds.
 The learned ``J`` is scaled to the true trace (its scale is not identifiable) and moved
@@ -102,11 +104,18 @@ def _training_minutes(records: list[dict]) -> float:
 
 
 def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEvaluation, protocol) -> tuple:
-    """The interpretability figures of the test split (module docstring for units).
+    """The interpretability figures of one split (module docstring for units).
+
+    Args:
+      spec, variables: the model.
+      dataset: the whole dataset.
+      test_index: the trajectories of the split (the test split's, or the validation's).
+      result: `so3jax.evaluate.evaluate_split` of those trajectories.
+      protocol: the evaluation protocol.
 
     Returns:
-      ``(report, curves)``: the JSON-ready summary, and per-frame arrays of the first
-      test trajectory for the figures.
+      ``(report, curves)``: the JSON-ready summary, and per-frame arrays of the split's
+      first trajectory for the figures.
     """
     first = protocol.first_scored_frame
     true_rotations = np.asarray(dataset.rotations[test_index][:, : protocol.num_frames], np.float64)
@@ -241,10 +250,12 @@ def _figures(
 
 
 def method_label(spec: model.ModelSpec, config) -> str:
-    """A table row's name for a run: the dynamics, the ablation and the leak marked."""
+    """A table row's name for a run: the dynamics, a decoder other than the paper's, the ablation, the leak."""
     label = {"lie_poisson": "Ours (Lie-Poisson)", "lstm": "LSTM baseline", "neural_ode": "Neural ODE baseline"}[
         spec.dynamics
     ]
+    if spec.decoder_kind != "mirror":
+        label += f", {spec.decoder_kind} decoder"
     if float(config.loss_weights.dyn) == 0.0:
         label += " without L_dyn"
     if spec.unpool_with_ground_truth_indices:
@@ -287,7 +298,7 @@ def evaluate_workdir(
     variables, step = restore_variables(spec, config, workdir, checkpoint)
     mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
     rows, results, seconds = {}, {}, {}
-    for split in ("train", "test"):
+    for split in ("train", "val", "test"):
         if not len(splits[split]):
             continue
         tick = time.perf_counter()
@@ -300,6 +311,9 @@ def evaluate_workdir(
     if "test" not in results:
         raise ValueError(f"{workdir}: the dataset's test split is empty (config.dataset.test_fraction)")
     latent, curves = latent_report(spec, variables, dataset, splits["test"], results["test"], protocol)
+    latent_val = None
+    if "val" in results:
+        latent_val, _ = latent_report(spec, variables, dataset, splits["val"], results["val"], protocol)
     records = read_metrics(workdir / "metrics.jsonl") if (workdir / "metrics.jsonl").exists() else []
     figure_paths = _figures(
         workdir, spec, variables, dataset, splits["test"], results["test"], protocol,
@@ -344,6 +358,7 @@ def evaluate_workdir(
         },
         "pixel_mse": rows,
         "latent": latent,
+        "latent_val": latent_val,
         "figures": figure_paths,
         "config": json.loads(config.to_json_best_effort()),
     }

@@ -29,6 +29,7 @@ from so3jax.checkpoints import RunCheckpoints
 from so3jax.losses import LossWeights
 from so3jax.metrics_log import MetricsLog
 from so3jax.model import ModelSpec
+from so3jax.networks import DECODER_KINDS
 
 # Images per chunk of the convolution blocks on CPU (BUILD_NOTES.md, "Speed").
 CPU_CONV_CHUNK_SIZE = 80
@@ -54,7 +55,7 @@ class LoopSpec:
 
 
 _CHOICES = {
-    "model.decoder_kind": ("mirror", "upsample"),
+    "model.decoder_kind": DECODER_KINDS,
     "model.dynamics": ("lie_poisson", "lstm", "neural_ode"),
     "model.time_unit": ("seconds", "frames"),
     "model.solver": ("rk4", "tsit5", "dopri5"),
@@ -65,6 +66,7 @@ _CHOICES = {
 _POSITIVE = (
     "training.batch_size", "training.log_every", "training.eval_every", "training.checkpoint_every",
     "training.keep_checkpoints", "optimizer.learning_rate_networks", "optimizer.learning_rate_dynamics",
+    "model.ray_decoder_width", "model.ray_decoder_depth",
 )  # fmt: skip
 _NON_NEGATIVE = (
     "training.val_windows",
@@ -142,6 +144,8 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         initial_inertia=tuple(float(x) for x in config.model.initial_inertia),
         dynamics=config.model.dynamics,
         unpool_with_ground_truth_indices=bool(config.model.unpool_with_ground_truth_indices),
+        ray_decoder_width=int(config.model.ray_decoder_width),
+        ray_decoder_depth=int(config.model.ray_decoder_depth),
     )
 
 

@@ -113,6 +113,7 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
         "protocol",
         "pixel_mse",
         "latent",
+        "latent_val",
         "figures",
         "config",
     } <= set(result)
@@ -120,7 +121,7 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     assert result["splits"] == {"train": 7, "val": 1, "test": 2}
     assert result["method"]["dynamics_parameter_count"] == 6 and result["method"]["conditioning_frames"] == 2
     assert result["protocol"]["scored_frames"] == [9, 11]
-    for split, count in (("train", 7), ("test", 2)):
+    for split, count in (("train", 7), ("val", 1), ("test", 2)):
         rows = result["pixel_mse"][split]
         assert set(rows) == {"prediction", "repeat_last_frame", "mean_training_image", "autoencoder"}
         for row in rows.values():
@@ -132,6 +133,9 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     )
     assert len(inertia["axis_angles_deg"]) == 3
     assert "momentum" in result["latent"] and result["latent"]["true_rad_per_frame"] > 0
+    # The validation split's latent report (what recipes are chosen on) has the same keys.
+    assert set(result["latent_val"]) == set(result["latent"])
+    assert result["latent_val"]["inertia"]["learned_normalised_moments"] == inertia["learned_normalised_moments"]
     assert "Ours (Lie-Poisson) at step 8 (latest); 6 dynamics parameters, 2 conditioning frames" in stdout
 
 
@@ -170,6 +174,12 @@ def test_the_table_prints_the_run_with_reference_rows(evaluated_workdir):
     assert f"{test_row['mean']:.2f} ± {test_row['std']:.2f}" in table
     assert "repeat last conditioning frame (reference)" in table and "mean training image (reference)" in table
     assert "Ablation" in table and "Latent space" in table
+    val_table = subprocess.run(
+        [sys.executable, "-m", "experiments.table", "--split=val", f"--workdirs={workdir}"],
+        cwd=REPO, check=True, capture_output=True, text=True,
+    ).stdout  # fmt: skip
+    val_row = result["pixel_mse"]["val"]["prediction"]
+    assert "| Val | AE floor (val) |" in val_table and f"{val_row['mean']:.2f} ± {val_row['std']:.2f}" in val_table
 
 
 def test_evaluating_a_directory_without_a_run_names_what_is_missing(tmp_path):

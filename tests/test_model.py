@@ -9,7 +9,9 @@ from scipy.spatial.transform import Rotation as ScipyRotation
 from so3jax import dynamics, inertia, losses, model, networks, so3
 
 
-@pytest.mark.parametrize(("image_size", "kind"), [(28, "mirror"), (28, "upsample"), (32, "mirror"), (64, "upsample")])
+@pytest.mark.parametrize(
+    ("image_size", "kind"), [(28, "mirror"), (28, "upsample"), (28, "ray"), (32, "mirror"), (64, "upsample")]
+)
 def test_forward_shapes_and_ranges(image_size, kind):
     spec = model.ModelSpec(image_size=image_size, decoder_kind=kind)
     variables = model.init_variables(spec, key=jax.random.key(0))
@@ -45,6 +47,37 @@ def test_decoder_depends_on_the_rotation_alone():
     again, _ = model.decode(spec, variables, rotation[::-1], train=False)
     np.testing.assert_allclose(decoded[::-1], again, atol=1e-6)
     assert not np.allclose(decoded[0], decoded[1], atol=1e-4)
+
+
+def test_body_frame_rays_are_the_pixels_seen_from_the_body():
+    rotations = ScipyRotation.random(3, random_state=4).as_matrix()
+    points, axes = networks.body_frame_rays(jnp.asarray(rotations, jnp.float32), 6)
+    for n, rotation in enumerate(rotations):
+        for row, column in [(0, 0), (0, 5), (2, 3), (5, 5)]:
+            # Row 0 is the top of the image (world +y), column 5 its right edge (+x).
+            pixel = np.array([(2 * column + 1) / 6 - 1, 1 - (2 * row + 1) / 6, 0.0])
+            np.testing.assert_allclose(points[n, row, column], rotation.T @ pixel, atol=1e-6)
+            np.testing.assert_allclose(axes[n, row, column], rotation.T @ [0.0, 0.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(networks.pixel_coordinates(6)[0, 5], [5 / 6, 5 / 6])
+
+
+def test_the_ray_decoder_rolls_its_image_with_the_body_like_the_renderer():
+    # A +90 degree roll about the view axis rotates a rendered frame by np.rot90(k=1)
+    # (tests/test_datagen_render.py); the ray decoder does the same for any weights.
+    decoder = networks.Decoder(kind="ray", image_size=28, ray_width=16, ray_depth=2)
+    rotations = jnp.asarray(ScipyRotation.random(4, random_state=5).as_matrix(), jnp.float32)
+    roll = jnp.asarray(ScipyRotation.from_euler("z", 90, degrees=True).as_matrix(), jnp.float32)
+
+    def latents(r):
+        return jnp.concatenate([r[..., :, 0], r[..., :, 1]], axis=-1)
+
+    variables = decoder.init(jax.random.key(0), latents(rotations), train=False)
+    images = decoder.apply(variables, latents(rotations), train=False)
+    rolled = decoder.apply(variables, latents(roll @ rotations), train=False)
+    np.testing.assert_allclose(rolled, np.rot90(images, k=1, axes=(1, 2)), atol=1e-6)
+    assert np.abs(rolled - images).max() > 1e-2  # a roll is not an invariance
+    chunked = networks.Decoder(kind="ray", image_size=28, ray_width=16, ray_depth=2, chunk_size=3)
+    np.testing.assert_allclose(chunked.apply(variables, latents(rotations), train=False), images, atol=1e-6)
 
 
 def test_initial_state_of_true_rotations_recovers_true_momentum(x64):

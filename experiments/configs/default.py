@@ -37,7 +37,11 @@ def get_config() -> ml_collections.ConfigDict:
     config.dataset.val_fraction = 0.1
 
     config.model = ml_collections.ConfigDict()
-    config.model.decoder_kind = "mirror"  # the paper's shapes; "upsample" is faster on CPU
+    # "mirror": the paper's shapes; "upsample"; "ray": a per-pixel MLP on the body-frame
+    # viewing ray (not the paper's; so3jax/networks.py, configs/ray_decoder.py).
+    config.model.decoder_kind = "mirror"
+    config.model.ray_decoder_width = 64  # the ray decoder's hidden units a layer
+    config.model.ray_decoder_depth = 3  # and its hidden layers
     config.model.time_unit = "seconds"  # the paper's dt = 1e-3; "frames" measures time in frames
     config.model.solver = "rk4"
     # so3jax.layers implementations (same mathematics): "auto" takes the custom CPU
