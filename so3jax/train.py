@@ -206,9 +206,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
         seed=config.seed,
     )
     training = config.training
-    order = windows.WindowOrder(
-        len(splits["train"]), num_frames, training.seq_len, training.batch_size, seed=config.seed
-    )
+    stages = windows.parse_curriculum(config.recipe.seq_len_curriculum, training.seq_len)
+    if len(stages) > 1 and training.num_steps <= 0:
+        raise ValueError("config.recipe.seq_len_curriculum needs config.training.num_steps > 0 (not epochs)")
+    for _, length in stages:
+        if length > num_frames:
+            raise ValueError(f"config.recipe.seq_len_curriculum: seq_len {length} exceeds the {num_frames} frames")
+    order = windows.CurriculumOrder(stages, len(splits["train"]), num_frames, training.batch_size, seed=config.seed)
     total_steps = (
         int(training.num_steps) if training.num_steps > 0 else math.ceil(training.num_epochs * order.steps_per_epoch())
     )
@@ -245,7 +249,7 @@ def autoencoder_report(spec: ModelSpec, state: train_step.TrainState, dataset, s
 
 
 def _train(
-    spec, recipe, loop: LoopSpec, order: windows.WindowOrder, dataset, splits, workdir: pathlib.Path
+    spec, recipe, loop: LoopSpec, order: windows.CurriculumOrder, dataset, splits, workdir: pathlib.Path
 ) -> train_step.TrainState:
     devices = jax.devices()
     if loop.batch_size % len(devices):
@@ -292,7 +296,7 @@ def _train(
     progress = tqdm(total=loop.total_steps, initial=start_step, desc="train", unit="step", disable=not is_chief)
     try:
         for step in range(start_step, loop.total_steps):
-            batch = gather(train_images, _to_global(order.batch(step), sharded), loop.seq_len)
+            batch = gather(train_images, _to_global(order.batch(step), sharded), order.seq_len(step))
             state, metrics = step_fn(state, batch, jax.random.fold_in(train_key, step))
             pending.append(metrics)
             done = step + 1
@@ -312,7 +316,8 @@ def _train(
                 summary.update(
                     true_normalised_moments=true_moments, true_rad_per_frame=true_speed,
                     steps_per_second=(done - last_logged) / elapsed,
-                    images_per_second=(done - last_logged) * loop.batch_size * loop.seq_len / elapsed,
+                    images_per_second=(done - last_logged) * loop.batch_size * order.seq_len(step) / elapsed,
+                    seq_len=order.seq_len(step),
                 )  # fmt: skip
                 log.write(done, "train", summary)
                 progress.set_postfix(

@@ -9,6 +9,10 @@ epochs, each epoch an independent permutation, are laid end to end and cut into 
 of ``B``. An epoch's last partial batch is completed by the next epoch's first windows,
 so shapes stay static and no window is ever dropped, and a resumed run draws exactly the
 batches that an uninterrupted one would.
+
+A curriculum over the window length (`parse_curriculum`, `CurriculumOrder`) trains on
+short windows first and longer ones later; each stage has its own such order, so the
+batches stay a pure function of the step.
 """
 
 import functools
@@ -98,6 +102,73 @@ class WindowOrder:
             flat.extend(self._epoch(epoch)[offset : offset + take])
         flat = np.asarray(flat)
         return np.stack(divmod(flat, self.windows_per_trajectory), axis=-1).astype(np.int32)
+
+
+def parse_curriculum(text: str, seq_len: int, field: str = "config.recipe.seq_len_curriculum") -> tuple:
+    """``"0:5,1500:10"`` -> ``((0, 5), (1500, 10))``: windows of 5 frames from step 0, 10 from 1500.
+
+    Args:
+      text: comma-separated ``start_step:seq_len`` stages, the first at step 0; empty
+        for one stage of ``seq_len`` frames.
+      seq_len: the window length without a curriculum.
+      field: the config field, for error messages.
+
+    Returns:
+      ``((start_step, seq_len), ...)``, start steps strictly increasing from 0.
+
+    Raises:
+      ValueError: naming the field and what is wrong with it.
+    """
+    if not text.strip():
+        return ((0, int(seq_len)),)
+    stages = []
+    for item in text.split(","):
+        try:
+            start, length = (int(part) for part in item.split(":"))
+        except ValueError:
+            raise ValueError(f"{field}: {item!r} is not 'start_step:seq_len' (e.g. '0:5,1500:10')") from None
+        if length < 3:
+            raise ValueError(f"{field}: seq_len {length} is below 3 (2 frames condition, 1 is predicted)")
+        stages.append((start, length))
+    starts = [start for start, _ in stages]
+    if starts[0] != 0 or any(b <= a for a, b in zip(starts, starts[1:], strict=False)):
+        raise ValueError(f"{field}: stages must start at step 0 and increase strictly, got steps {starts}")
+    return tuple(stages)
+
+
+class CurriculumOrder:
+    """A `WindowOrder` per curriculum stage: the windows and their length at each step.
+
+    Stage ``k`` draws ``WindowOrder(..., seed=seed + k).batch(step - start_k)``, so a
+    one-stage curriculum is exactly ``WindowOrder(..., seed)``.
+
+    Args:
+      stages: ``((start_step, seq_len), ...)`` from `parse_curriculum`.
+      num_trajectories, num_frames, batch_size, seed: as `WindowOrder`.
+    """
+
+    def __init__(self, stages, num_trajectories: int, num_frames: int, batch_size: int, seed: int):
+        self.stages = tuple(stages)
+        self.orders = [
+            WindowOrder(num_trajectories, num_frames, length, batch_size, seed=seed + k)
+            for k, (_, length) in enumerate(self.stages)
+        ]
+
+    def _stage(self, step: int) -> int:
+        return max(k for k, (start, _) in enumerate(self.stages) if start <= step)
+
+    def seq_len(self, step: int) -> int:
+        """The window length at ``step``."""
+        return self.stages[self._stage(step)][1]
+
+    def batch(self, step: int) -> np.ndarray:
+        """The ``(B, 2)`` windows of ``step`` (`WindowOrder.batch` of its stage)."""
+        k = self._stage(step)
+        return self.orders[k].batch(step - self.stages[k][0])
+
+    def steps_per_epoch(self) -> float:
+        """Batches per pass over the first stage's windows."""
+        return self.orders[0].steps_per_epoch()
 
 
 def all_windows(num_trajectories: int, num_frames: int, seq_len: int, stride: int = 1) -> np.ndarray:

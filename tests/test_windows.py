@@ -52,3 +52,31 @@ def test_all_windows_and_gather_cut_the_right_frames():
     assert gathered.dtype == np.float32 and gathered.shape == (9, 3, 2, 2, 3)
     for row, (trajectory, start) in enumerate(index):
         np.testing.assert_allclose(gathered[row, :, 0, 0, 0] * 255, 10 * trajectory + start + np.arange(3), rtol=1e-6)
+
+
+def test_a_curriculum_switches_window_length_at_its_steps_and_one_stage_is_the_plain_order():
+    stages = windows.parse_curriculum("0:3,4:6", seq_len=10)
+    assert stages == ((0, 3), (4, 6))
+    order = windows.CurriculumOrder(stages, num_trajectories=5, num_frames=12, batch_size=4, seed=3)
+    assert [order.seq_len(step) for step in range(7)] == [3, 3, 3, 3, 6, 6, 6]
+    np.testing.assert_array_equal(order.batch(2), windows.WindowOrder(5, 12, 3, 4, seed=3).batch(2))
+    # Stage 1 starts its own order at its first step; its windows fit 6 frames.
+    np.testing.assert_array_equal(order.batch(5), windows.WindowOrder(5, 12, 6, 4, seed=4).batch(1))
+    assert order.batch(5)[:, 1].max() <= 12 - 6
+    plain = windows.CurriculumOrder(windows.parse_curriculum("", seq_len=5), 5, 12, 4, seed=3)
+    for step in (0, 7, 30):
+        np.testing.assert_array_equal(plain.batch(step), windows.WindowOrder(5, 12, 5, 4, seed=3).batch(step))
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("5:3", "must start at step 0"),
+        ("0:3,0:5", "increase strictly"),
+        ("0:2", "below 3"),
+        ("0-5", "start_step:seq_len"),
+    ],
+)
+def test_a_bad_curriculum_is_named(text, message):
+    with pytest.raises(ValueError, match=f"seq_len_curriculum.*{message}"):
+        windows.parse_curriculum(text, seq_len=5)

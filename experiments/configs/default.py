@@ -71,6 +71,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.recipe = ml_collections.ConfigDict()
     config.recipe.ae_warmup_steps = 0  # the paper trains every term from the start
     config.recipe.dynamics_ramp_steps = 0
+    # Window-length curriculum "start_step:seq_len,...", e.g. "0:5,1500:10" (empty: always
+    # training.seq_len). Validation always uses training.seq_len.
+    config.recipe.seq_len_curriculum = ""
 
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3
