@@ -109,6 +109,8 @@ class WindowPrediction(NamedTuple):
       predicted_momenta: ``(B, tau, 3)`` rollout ``pi_t``.
       encoded_momenta: ``(B, tau - 1, 3)`` ``J Omega(R_enc_t, R_enc_{t+1})``.
       inverse_inertia: ``(3, 3)`` learned ``J^-1``.
+      encoded_rates: ``(B, tau - 1, 3)`` ``Omega(R_enc_t, R_enc_{t+1})``.
+      inertia_tensor: ``(3, 3)`` learned ``J``.
       predicted_latents: ``(B, tau - 1, 6)`` a baseline's free latents for ``t = 1 ..``.
     """
 
@@ -120,6 +122,8 @@ class WindowPrediction(NamedTuple):
     encoded_momenta: jax.Array | None = None
     inverse_inertia: jax.Array | None = None
     predicted_latents: jax.Array | None = None
+    encoded_rates: jax.Array | None = None
+    inertia_tensor: jax.Array | None = None
 
 
 def networks(spec: ModelSpec) -> tuple[Encoder, Decoder]:
@@ -302,8 +306,9 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
         states = rollout(start.q, start.pi)
         predicted = so3.quaternion_to_rotation(states.q)
         fields = dict(
-            predicted_momenta=states.pi, encoded_momenta=omegas @ inertia_tensor.T, inverse_inertia=inverse_inertia
-        )
+            predicted_momenta=states.pi, encoded_momenta=omegas @ inertia_tensor.T, inverse_inertia=inverse_inertia,
+            encoded_rates=omegas, inertia_tensor=inertia_tensor,
+        )  # fmt: skip
     else:
         latents = baselines.latent_from_rotation(encoded)
         if spec.dynamics == "lstm":
@@ -335,12 +340,20 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
     return prediction, {"encoder": encoder_stats, "decoder": decoder_stats}
 
 
-def loss_terms(windows: Windows, prediction: WindowPrediction) -> dict[str, jax.Array]:
+def loss_terms(
+    windows: Windows, prediction: WindowPrediction, *, detach_latent_targets: bool = False
+) -> dict[str, jax.Array]:
     """Every loss term of a forward pass, unweighted.
 
     Args:
       windows: the ``(B, tau, H, W, 3)`` frames the prediction was made from.
       prediction: the forward pass.
+      detach_latent_targets: the latent terms' encoded side (``R_enc_t``, ``Omega`` of
+        the encodings, a baseline's encoded latents) is a constant target
+        (`jax.lax.stop_gradient`): the latent terms then train the dynamics and, through
+        the rollout's start, the first two encodings, but cannot pull every encoding
+        toward a static latent, which zeroes all three terms at once (BUILD_NOTES.md,
+        issue 5). The values are unchanged; ``J`` keeps its gradient. Not the paper's.
 
     Returns:
       ``{"ae", "dyn", "latent_rotation", "latent_momentum", "energy", "latent_vector"}``
@@ -357,18 +370,19 @@ def loss_terms(windows: Windows, prediction: WindowPrediction) -> dict[str, jax.
         "energy": zero,
         "latent_vector": zero,
     }
+    target = jax.lax.stop_gradient if detach_latent_targets else (lambda x: x)
+    encoded_rotations = target(prediction.encoded_rotations)
     if prediction.predicted_latents is not None:
-        encoded_latents = baselines.latent_from_rotation(prediction.encoded_rotations[:, 1:])
+        encoded_latents = baselines.latent_from_rotation(encoded_rotations[:, 1:])
         terms["latent_vector"] = latent_vector_loss(encoded_latents, prediction.predicted_latents)
         return terms
-    terms["latent_rotation"] = latent_rotation_loss(
-        prediction.encoded_rotations[:, 1:], prediction.predicted_rotations[:, 1:]
-    )
+    terms["latent_rotation"] = latent_rotation_loss(encoded_rotations[:, 1:], prediction.predicted_rotations[:, 1:])
+    encoded_momenta = prediction.encoded_momenta
+    if detach_latent_targets:
+        encoded_momenta = target(prediction.encoded_rates) @ prediction.inertia_tensor.T
     # Encoded momenta exist for t = 0 .. tau-2; t = 0 is the rollout's own start.
-    terms["latent_momentum"] = latent_momentum_loss(
-        prediction.encoded_momenta[:, 1:], prediction.predicted_momenta[:, 1:-1]
-    )
-    terms["energy"] = energy_loss(prediction.encoded_momenta, prediction.inverse_inertia)
+    terms["latent_momentum"] = latent_momentum_loss(encoded_momenta[:, 1:], prediction.predicted_momenta[:, 1:-1])
+    terms["energy"] = energy_loss(encoded_momenta, prediction.inverse_inertia)
     return terms
 
 

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
@@ -231,3 +232,27 @@ def test_baselines_use_the_latent_mse_and_the_model_its_three_latent_terms(dynam
     assert terms[dynamics]["latent_rotation"] == terms[dynamics]["latent_momentum"] == terms[dynamics]["energy"] == 0.0
     # Hand value of the baseline's latent term: MSE of the 6-vectors.
     assert float(losses.latent_vector_loss(jnp.ones((2, 6)), jnp.zeros((2, 6)))) == pytest.approx(1.0)
+
+
+def test_detached_latent_targets_keep_the_values_and_stop_only_the_encoded_sides_gradient():
+    spec = model.ModelSpec(frame_dt=1.0, initial_inertia=(1.0, 2.0, 3.0))
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    frames = jax.random.uniform(jax.random.key(1), (2, 4, 28, 28, 3))
+
+    def terms(params, detach):
+        prediction, _ = model.predict_windows(spec, {**variables, "params": params}, frames, train=False)
+        return model.loss_terms(frames, prediction, detach_latent_targets=detach)
+
+    paper, detached = terms(variables["params"], False), terms(variables["params"], True)
+    for name in paper:
+        np.testing.assert_allclose(detached[name], paper[name], rtol=1e-6)
+
+    def gradient_norms(name, detach):
+        grads = jax.grad(lambda p: terms(p, detach)[name])(variables["params"])
+        return {part: float(optax.tree.norm(grads[part])) for part in ("encoder", "inertia")}
+
+    # The energy term sees the encodings only as a target: no encoder gradient once detached.
+    assert gradient_norms("energy", True)["encoder"] == 0.0 and gradient_norms("energy", True)["inertia"] > 0
+    assert gradient_norms("energy", False)["encoder"] > 0
+    # The rotation term still reaches the encoder through the rollout's start.
+    assert gradient_norms("latent_rotation", True)["encoder"] > 0

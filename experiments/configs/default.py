@@ -74,6 +74,10 @@ def get_config() -> ml_collections.ConfigDict:
     # Window-length curriculum "start_step:seq_len,...", e.g. "0:5,1500:10" (empty: always
     # training.seq_len). Validation always uses training.seq_len.
     config.recipe.seq_len_curriculum = ""
+    # The latent terms' encoded side as a constant target (stop-gradient): they train the
+    # dynamics, and cannot pull every encoding toward a static latent (so3jax.model.loss_terms).
+    # Not the paper's, which trains both sides.
+    config.recipe.detach_latent_targets = False
 
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3
