@@ -70,6 +70,7 @@ class ModelSpec:
         never a default, needs ``decoder_kind="mirror"``.
       ray_decoder_width: hidden units a layer of the ray decoder.
       ray_decoder_depth: hidden layers of the ray decoder.
+      ray_decoder_octaves: Fourier-feature octaves of the ray decoder's inputs (0: none).
     """
 
     image_size: int = 28
@@ -84,6 +85,7 @@ class ModelSpec:
     unpool_with_ground_truth_indices: bool = False
     ray_decoder_width: int = 64
     ray_decoder_depth: int = 3
+    ray_decoder_octaves: int = 0
 
     def __post_init__(self):
         if self.dynamics not in DYNAMICS_PARAMS:
@@ -131,7 +133,7 @@ def networks(spec: ModelSpec) -> tuple[Encoder, Decoder]:
     encoder = Encoder(conv_impl=spec.conv_impl, pool_impl=spec.pool_impl, chunk_size=spec.conv_chunk_size)
     decoder = Decoder(
         image_size=spec.image_size, kind=spec.decoder_kind, conv_impl=spec.conv_impl, chunk_size=spec.conv_chunk_size,
-        ray_width=spec.ray_decoder_width, ray_depth=spec.ray_decoder_depth,
+        ray_width=spec.ray_decoder_width, ray_depth=spec.ray_decoder_depth, ray_octaves=spec.ray_decoder_octaves,
     )  # fmt: skip
     return encoder, decoder
 

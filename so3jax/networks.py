@@ -144,17 +144,27 @@ def body_frame_rays(rotations: Float[Array, "n 3 3"], image_size: int) -> tuple[
     return points, axes
 
 
+def fourier_features(x: jax.Array, octaves: int) -> jax.Array:
+    """``x`` followed by ``sin(2^k pi x)`` and ``cos(2^k pi x)``, ``k < octaves``, on the last axis."""
+    if octaves <= 0:
+        return x
+    angles = jnp.pi * x[..., None, :] * (2.0 ** jnp.arange(octaves))[:, None]
+    features = [x, jnp.sin(angles).reshape(*x.shape[:-1], -1), jnp.cos(angles).reshape(*x.shape[:-1], -1)]
+    return jnp.concatenate(features, axis=-1)
+
+
 class _RayBlock(nn.Module):
     """The "ray" decoder's per-pixel MLP (module docstring); per-example, so it may chunk."""
 
     image_size: int
     width: int
     depth: int
+    octaves: int
 
     @nn.compact
     def __call__(self, carry, latents):
         rotations = so3.gram_schmidt(latents[..., :3], latents[..., 3:])
-        x = jnp.concatenate(body_frame_rays(rotations, self.image_size), axis=-1)
+        x = fourier_features(jnp.concatenate(body_frame_rays(rotations, self.image_size), axis=-1), self.octaves)
         for _ in range(self.depth):
             x = nn.elu(nn.Dense(self.width)(x))
         return carry, nn.Dense(3)(x)
@@ -242,6 +252,7 @@ class Decoder(nn.Module):
       chunk_size: as in `Encoder` (the mirror and ray decoders' per-example blocks).
       ray_width: hidden units of each layer of the ray decoder.
       ray_depth: hidden layers of the ray decoder.
+      ray_octaves: Fourier features of the ray decoder's inputs (`fourier_features`; 0: none).
     """
 
     image_size: int = 28
@@ -250,6 +261,7 @@ class Decoder(nn.Module):
     chunk_size: int = 0
     ray_width: int = 64
     ray_depth: int = 3
+    ray_octaves: int = 0
 
     @nn.compact
     def __call__(self, latents: Latents, *, train: bool, pool_masks=None) -> Images:
@@ -269,7 +281,9 @@ class Decoder(nn.Module):
             raise ValueError(f"max-unpooling with pool masks needs the 'mirror' decoder, got kind {self.kind!r}")
 
         if self.kind == "ray":
-            fields = dict(image_size=self.image_size, width=self.ray_width, depth=self.ray_depth)
+            fields = dict(
+                image_size=self.image_size, width=self.ray_width, depth=self.ray_depth, octaves=self.ray_octaves
+            )
             return nn.sigmoid(_per_example(_RayBlock, latents, self.chunk_size, "rays", **fields))
 
         def conv(features, padding):

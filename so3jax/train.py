@@ -72,6 +72,7 @@ _NON_NEGATIVE = (
     "training.val_windows",
     "recipe.ae_warmup_steps",
     "recipe.dynamics_ramp_steps",
+    "model.ray_decoder_octaves",
     "optimizer.lr_warmup_steps",
 )
 
@@ -146,6 +147,7 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         unpool_with_ground_truth_indices=bool(config.model.unpool_with_ground_truth_indices),
         ray_decoder_width=int(config.model.ray_decoder_width),
         ray_decoder_depth=int(config.model.ray_decoder_depth),
+        ray_decoder_octaves=int(config.model.ray_decoder_octaves),
     )
 
 

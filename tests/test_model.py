@@ -65,7 +65,7 @@ def test_body_frame_rays_are_the_pixels_seen_from_the_body():
 def test_the_ray_decoder_rolls_its_image_with_the_body_like_the_renderer():
     # A +90 degree roll about the view axis rotates a rendered frame by np.rot90(k=1)
     # (tests/test_datagen_render.py); the ray decoder does the same for any weights.
-    decoder = networks.Decoder(kind="ray", image_size=28, ray_width=16, ray_depth=2)
+    decoder = networks.Decoder(kind="ray", image_size=28, ray_width=16, ray_depth=2, ray_octaves=2)
     rotations = jnp.asarray(ScipyRotation.random(4, random_state=5).as_matrix(), jnp.float32)
     roll = jnp.asarray(ScipyRotation.from_euler("z", 90, degrees=True).as_matrix(), jnp.float32)
 
@@ -77,8 +77,18 @@ def test_the_ray_decoder_rolls_its_image_with_the_body_like_the_renderer():
     rolled = decoder.apply(variables, latents(roll @ rotations), train=False)
     np.testing.assert_allclose(rolled, np.rot90(images, k=1, axes=(1, 2)), atol=1e-6)
     assert np.abs(rolled - images).max() > 1e-2  # a roll is not an invariance
-    chunked = networks.Decoder(kind="ray", image_size=28, ray_width=16, ray_depth=2, chunk_size=3)
+    chunked = networks.Decoder(kind="ray", image_size=28, ray_width=16, ray_depth=2, ray_octaves=2, chunk_size=3)
     np.testing.assert_allclose(chunked.apply(variables, latents(rotations), train=False), images, atol=1e-6)
+
+
+def test_fourier_features_are_the_octaves_of_each_input():
+    x = jnp.array([[0.25, -0.5]])
+    features = np.asarray(networks.fourier_features(x, 2))
+    expected = [0.25, -0.5]
+    expected += [np.sin(np.pi * 0.25), np.sin(-np.pi * 0.5), np.sin(2 * np.pi * 0.25), np.sin(-2 * np.pi * 0.5)]
+    expected += [np.cos(np.pi * 0.25), np.cos(-np.pi * 0.5), np.cos(2 * np.pi * 0.25), np.cos(-2 * np.pi * 0.5)]
+    np.testing.assert_allclose(features[0], expected, atol=1e-6)
+    np.testing.assert_array_equal(networks.fourier_features(x, 0), x)
 
 
 def test_initial_state_of_true_rotations_recovers_true_momentum(x64):

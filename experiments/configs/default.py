@@ -42,6 +42,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.model.decoder_kind = "mirror"
     config.model.ray_decoder_width = 64  # the ray decoder's hidden units a layer
     config.model.ray_decoder_depth = 3  # and its hidden layers
+    config.model.ray_decoder_octaves = 0  # Fourier features of its inputs (0: none)
     config.model.time_unit = "seconds"  # the paper's dt = 1e-3; "frames" measures time in frames
     config.model.solver = "rk4"
     # so3jax.layers implementations (same mathematics): "auto" takes the custom CPU
