@@ -249,15 +249,34 @@ def _figures(
     return {name: str(path.relative_to(workdir)) for name, path in written.items()}
 
 
+# The paper's weights of L_latent_R, L_latent_pi and L_energy (configs/default.py).
+PAPER_LATENT_WEIGHTS = {"latent_rotation": 1.0, "latent_momentum": 1.0, "energy": 0.1}
+
+
 def method_label(spec: model.ModelSpec, config) -> str:
-    """A table row's name for a run: the dynamics, a decoder other than the paper's, the ablation, the leak."""
+    """A table row's name: the dynamics, the ablation, the departures from the paper studied in issue 5, the leak.
+
+    The departures named: a decoder other than the mirror, latent-term weights other than
+    the paper's, detached latent targets and a window-length curriculum.
+    """
     label = {"lie_poisson": "Ours (Lie-Poisson)", "lstm": "LSTM baseline", "neural_ode": "Neural ODE baseline"}[
         spec.dynamics
     ]
-    if spec.decoder_kind != "mirror":
-        label += f", {spec.decoder_kind} decoder"
     if float(config.loss_weights.dyn) == 0.0:
         label += " without L_dyn"
+    variants = []
+    if spec.decoder_kind != "mirror":
+        variants.append(f"{spec.decoder_kind} decoder")
+    if spec.dynamics == "lie_poisson":
+        weights = {name: float(config.loss_weights[name]) for name in PAPER_LATENT_WEIGHTS}
+        if weights != PAPER_LATENT_WEIGHTS:
+            variants.append("latent weights " + "/".join(f"{weights[name]:g}" for name in PAPER_LATENT_WEIGHTS))
+    if config.recipe.get("detach_latent_targets", False):
+        variants.append("detached latent targets")
+    if config.recipe.get("seq_len_curriculum", ""):
+        variants.append(f"window curriculum {config.recipe.seq_len_curriculum}")
+    if variants:
+        label += " (" + ", ".join(variants) + ")"
     if spec.unpool_with_ground_truth_indices:
         label += ", leaky decoder (unpools with ground-truth indices)"
     return label

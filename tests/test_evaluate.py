@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from so3jax import evaluate, model
+from so3jax import evaluate, model, report
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PROTOCOL = evaluate.Protocol(first_scored_frame=9, horizon=4)
@@ -198,7 +198,7 @@ def test_latent_report_of_a_perfect_latent_in_another_frame_and_scale_matches_th
 
     from scipy.spatial.transform import Rotation as ScipyRotation
 
-    from so3jax import dynamics, inertia, report, so3
+    from so3jax import dynamics, inertia, so3
 
     dt, protocol = 1e-3, evaluate.Protocol(first_scored_frame=9, horizon=6)
     inverse_inertia = np.array([[2.4, 0.1, 0.0], [0.1, 0.71, 0.05], [0.0, 0.05, 0.6]])
@@ -237,3 +237,18 @@ def test_latent_report_of_a_perfect_latent_in_another_frame_and_scale_matches_th
     assert latent["momentum"]["encoded_energy_relative_std"] < 2e-3
     np.testing.assert_allclose(curves["predicted_momenta"][7:], momenta[0, 7:], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(curves["predicted_energy"][7:], curves["true_energy"][7:], rtol=1e-6)
+
+
+def test_a_run_s_label_names_each_departure_from_the_paper():
+    from experiments.configs import default
+
+    config = default.get_config()
+    assert report.method_label(model.ModelSpec(), config) == "Ours (Lie-Poisson)"
+    config.model.decoder_kind = "ray"
+    config.loss_weights.energy = 0.0
+    config.recipe.detach_latent_targets = True
+    config.recipe.seq_len_curriculum = "0:5,100:10"
+    label = report.method_label(model.ModelSpec(decoder_kind="ray"), config)
+    assert label == (
+        "Ours (Lie-Poisson) (ray decoder, latent weights 1/1/0, detached latent targets, window curriculum 0:5,100:10)"
+    )
