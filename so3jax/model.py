@@ -46,6 +46,9 @@ from so3jax.networks import Decoder, DecoderKind, Encoder
 Variables = dict[str, Any]
 Windows = Float[Array, "batch tau height width 3"]
 
+# Keeps the relative latent terms finite for an exactly static latent (`loss_terms`).
+RELATIVE_EPS = 1e-12
+
 # The parameter subtree that holds each dynamics model (the optimiser's "dynamics" group).
 DYNAMICS_PARAMS = {"lie_poisson": "inertia", "lstm": "lstm", "neural_ode": "neural_ode"}
 
@@ -343,7 +346,11 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
 
 
 def loss_terms(
-    windows: Windows, prediction: WindowPrediction, *, detach_latent_targets: bool = False
+    windows: Windows,
+    prediction: WindowPrediction,
+    *,
+    detach_latent_targets: bool = False,
+    relative_latent_terms: bool = False,
 ) -> dict[str, jax.Array]:
     """Every loss term of a forward pass, unweighted.
 
@@ -356,6 +363,14 @@ def loss_terms(
         the rollout's start, the first two encodings, but cannot pull every encoding
         toward a static latent, which zeroes all three terms at once (BUILD_NOTES.md,
         issue 5). The values are unchanged; ``J`` keeps its gradient. Not the paper's.
+      relative_latent_terms: divide each of the model's three latent terms by the same
+        term of a trivial prediction made from the encodings of the batch: ``L_latent_R``
+        by that of predicting ``R_enc_0`` at every step (a static latent),
+        ``L_latent_pi`` by the mean ``|Pi_enc|^2`` (predicting zero momentum) and
+        ``L_energy`` by the squared mean energy (so it is the squared relative spread).
+        Each ratio is unchanged when the encoded motion is slowed uniformly, or ``J``
+        is scaled, so none of them rewards a static latent or a vanishing ``J`` as the
+        absolute terms do. Not the paper's.
 
     Returns:
       ``{"ae", "dyn", "latent_rotation", "latent_momentum", "energy", "latent_vector"}``
@@ -385,6 +400,13 @@ def loss_terms(
     # Encoded momenta exist for t = 0 .. tau-2; t = 0 is the rollout's own start.
     terms["latent_momentum"] = latent_momentum_loss(encoded_momenta[:, 1:], prediction.predicted_momenta[:, 1:-1])
     terms["energy"] = energy_loss(encoded_momenta, prediction.inverse_inertia)
+    if relative_latent_terms:
+        rotations, momenta = prediction.encoded_rotations, prediction.encoded_momenta
+        static = jnp.broadcast_to(rotations[:, :1], rotations[:, 1:].shape)
+        mean_energy = jnp.mean(dynamics.energy(momenta, prediction.inverse_inertia))
+        terms["latent_rotation"] /= latent_rotation_loss(rotations[:, 1:], static) + RELATIVE_EPS
+        terms["latent_momentum"] /= jnp.mean(jnp.sum(momenta[:, 1:] ** 2, axis=-1)) + RELATIVE_EPS
+        terms["energy"] /= mean_energy**2 + RELATIVE_EPS
     return terms
 
 

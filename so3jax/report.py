@@ -257,7 +257,7 @@ def method_label(spec: model.ModelSpec, config) -> str:
     """A table row's name: the dynamics, the ablation, the departures from the paper studied in issue 5, the leak.
 
     The departures named: a decoder other than the mirror, latent-term weights other than
-    the paper's, detached latent targets and a window-length curriculum.
+    the paper's, detached or relative latent terms and a window-length curriculum.
     """
     label = {"lie_poisson": "Ours (Lie-Poisson)", "lstm": "LSTM baseline", "neural_ode": "Neural ODE baseline"}[
         spec.dynamics
@@ -273,6 +273,8 @@ def method_label(spec: model.ModelSpec, config) -> str:
             variants.append("latent weights " + "/".join(f"{weights[name]:g}" for name in PAPER_LATENT_WEIGHTS))
     if config.recipe.get("detach_latent_targets", False):
         variants.append("detached latent targets")
+    if config.recipe.get("relative_latent_terms", False):
+        variants.append("relative latent terms")
     if config.recipe.get("seq_len_curriculum", ""):
         variants.append(f"window curriculum {config.recipe.seq_len_curriculum}")
     if variants:

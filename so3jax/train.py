@@ -163,6 +163,7 @@ def recipe_from_config(config: ml_collections.ConfigDict, total_steps: int) -> t
         lr_warmup_steps=int(config.optimizer.lr_warmup_steps),
         total_steps=total_steps,
         detach_latent_targets=bool(config.recipe.detach_latent_targets),
+        relative_latent_terms=bool(config.recipe.relative_latent_terms),
     )
 
 

@@ -266,3 +266,45 @@ def test_detached_latent_targets_keep_the_values_and_stop_only_the_encoded_sides
     assert gradient_norms("energy", False)["encoder"] > 0
     # The rotation term still reaches the encoder through the rollout's start.
     assert gradient_norms("latent_rotation", True)["encoder"] > 0
+
+
+def _window_prediction(rate_scale, momentum_scale, inertia_scale):
+    # Encoded: a constant-rate rotation; predicted: a slightly different rate; momenta
+    # and J scaled as asked. Images are zero (ae and dyn do not matter here).
+    rng = np.random.default_rng(7)
+    axis_enc, axis_pred = rng.normal(size=(2, 3))
+    steps = np.arange(5)[:, None]
+    encoded = ScipyRotation.from_rotvec(rate_scale * 0.05 * steps * axis_enc).as_matrix()
+    predicted = ScipyRotation.from_rotvec(rate_scale * 0.05 * steps * (axis_enc + 0.1 * axis_pred)).as_matrix()
+    momenta = momentum_scale * rng.normal(size=(1, 5, 3))
+    images = jnp.zeros((1, 5, 2, 2, 3))
+    return model.WindowPrediction(
+        encoded_rotations=jnp.asarray(encoded[None]), reconstructions=images,
+        predicted_rotations=jnp.asarray(predicted[None]), predictions=images[:, 1:],
+        predicted_momenta=jnp.asarray(momenta * 1.1), encoded_momenta=jnp.asarray(momenta[:, :4]),
+        inverse_inertia=jnp.diag(jnp.array([1.0, 2.0, 3.0])) / inertia_scale,
+    )  # fmt: skip
+
+
+def test_relative_latent_terms_do_not_reward_a_slower_latent_or_a_smaller_inertia(x64):
+    images = jnp.zeros((1, 5, 2, 2, 3))
+
+    def terms(*scales, relative):
+        return model.loss_terms(images, _window_prediction(*scales), relative_latent_terms=relative)
+
+    base = terms(1.0, 1.0, 1.0, relative=True)
+    slow = terms(0.5, 0.5, 1.0, relative=True)  # the encoded motion at half speed
+    small_j = terms(1.0, 0.1, 0.1, relative=True)  # J and Pi scaled by 0.1
+    absolute = terms(1.0, 1.0, 1.0, relative=False)
+    absolute_slow = terms(0.5, 0.5, 1.0, relative=False)
+    for name in ("latent_rotation", "latent_momentum", "energy"):
+        # The absolute terms fall about 4-fold at half speed; the relative ones do not move.
+        assert float(absolute_slow[name]) < 0.3 * float(absolute[name]), name
+        np.testing.assert_allclose(slow[name], base[name], rtol=2e-3, err_msg=name)
+    np.testing.assert_allclose(small_j["latent_momentum"], base["latent_momentum"], rtol=1e-9)
+    np.testing.assert_allclose(small_j["energy"], base["energy"], rtol=1e-9)
+    # Hand values: a static prediction scores 1; momenta predicted 10 % too large, 0.01.
+    static = _window_prediction(1.0, 1.0, 1.0)
+    static = static._replace(predicted_rotations=jnp.broadcast_to(static.encoded_rotations[:, :1], (1, 5, 3, 3)))
+    assert float(model.loss_terms(images, static, relative_latent_terms=True)["latent_rotation"]) == pytest.approx(1.0)
+    np.testing.assert_allclose(base["latent_momentum"], 0.01, rtol=1e-9)

@@ -79,6 +79,10 @@ def get_config() -> ml_collections.ConfigDict:
     # dynamics, and cannot pull every encoding toward a static latent (so3jax.model.loss_terms).
     # Not the paper's, which trains both sides.
     config.recipe.detach_latent_targets = False
+    # Each latent term divided by that of a trivial prediction (static latent, zero momentum,
+    # mean energy): scale-free, so slowing the latent does not lower it (so3jax.model.loss_terms).
+    # Not the paper's.
+    config.recipe.relative_latent_terms = False
 
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3

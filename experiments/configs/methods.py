@@ -18,17 +18,22 @@ BASE_CONFIGS = (
     "nu_prism",
     "quickstart",
     "uniform_prism_cpu",
+    "cpu",
     "test",
 )
 
 
 def base_config(name: str) -> ml_collections.ConfigDict:
-    """The config of ``experiments/configs/<name>.py``.
+    """The config of ``experiments/configs/<name>.py``; ``<name>/<arg>`` passes ``arg`` to it.
+
+    ``lstm.py:cpu/nu_cube`` is the LSTM over ``cpu.py:nu_cube``.
 
     Raises:
       ValueError: ``name`` is not one of `BASE_CONFIGS`.
     """
     name = name or "uniform_cube"
+    name, _, argument = name.partition("/")
     if name not in BASE_CONFIGS:
-        raise ValueError(f"the config after ':' must be one of {BASE_CONFIGS}, got {name!r}")
-    return importlib.import_module(f"experiments.configs.{name}").get_config()
+        raise ValueError(f"the config after ':' must be one of {BASE_CONFIGS} (optionally '/<arg>'), got {name!r}")
+    module = importlib.import_module(f"experiments.configs.{name}")
+    return module.get_config(argument) if argument else module.get_config()
