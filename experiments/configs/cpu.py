@@ -22,4 +22,10 @@ def get_config(preset: str = "uniform_prism"):
         raise ValueError(f"cpu.py: the dataset after ':' must be one of {PRESETS}, got {preset!r}")
     config = uniform_prism_cpu.get_config()
     config.dataset.generation.preset = preset
+    # The one lever that won on validation (BUILD_NOTES.md, "Learning in a CPU budget"):
+    # the paper's latent terms at a tenth of their weight. At full weight they pull the
+    # latent toward standing still and cost the autoencoder its sharpness.
+    config.loss_weights.latent_rotation = 0.1
+    config.loss_weights.latent_momentum = 0.1
+    config.loss_weights.energy = 0.01
     return config

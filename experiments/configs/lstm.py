@@ -18,6 +18,8 @@ def get_config(base: str = ""):
     """Returns the LSTM config over ``experiments/configs/<base>.py``."""
     config = methods.base_config(base)
     config.model.dynamics = "lstm"
+    # The LSTM reads 9 frames before it predicts: it trains on its fixed 10-frame windows.
+    config.recipe.seq_len_curriculum = ""
     training = config.training
     if training.seq_len < LSTM_WINDOW:
         training.batch_size = max(1, training.batch_size * training.seq_len // LSTM_WINDOW)
