@@ -3,7 +3,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
@@ -244,28 +243,35 @@ def test_baselines_use_the_latent_mse_and_the_model_its_three_latent_terms(dynam
     assert float(losses.latent_vector_loss(jnp.ones((2, 6)), jnp.zeros((2, 6)))) == pytest.approx(1.0)
 
 
-def test_detached_latent_targets_keep_the_values_and_stop_only_the_encoded_sides_gradient():
-    spec = model.ModelSpec(frame_dt=1.0, initial_inertia=(1.0, 2.0, 3.0))
-    variables = model.init_variables(spec, key=jax.random.key(0))
-    frames = jax.random.uniform(jax.random.key(1), (2, 4, 28, 28, 3))
+def test_detached_latent_targets_keep_the_values_and_stop_only_the_encoded_sides_gradient(x64):
+    images = jnp.zeros((1, 5, 2, 2, 3))
+    base = _window_prediction(1.0, 1.0, 1.0)
+    rates = jnp.asarray(np.random.default_rng(3).normal(size=(1, 4, 3)))
+    inertia_tensor = jnp.linalg.inv(base.inverse_inertia)
 
-    def terms(params, detach):
-        prediction, _ = model.predict_windows(spec, {**variables, "params": params}, frames, train=False)
-        return model.loss_terms(frames, prediction, detach_latent_targets=detach)
+    def terms(encoded_rotations, encoded_rates, inertia_tensor, detach):
+        prediction = base._replace(
+            encoded_rotations=encoded_rotations, encoded_rates=encoded_rates, inertia_tensor=inertia_tensor,
+            encoded_momenta=encoded_rates @ inertia_tensor.T, inverse_inertia=jnp.linalg.inv(inertia_tensor),
+        )  # fmt: skip
+        return model.loss_terms(images, prediction, detach_latent_targets=detach)
 
-    paper, detached = terms(variables["params"], False), terms(variables["params"], True)
+    arguments = (base.encoded_rotations, rates, inertia_tensor)
+    paper, detached = terms(*arguments, False), terms(*arguments, True)
     for name in paper:
-        np.testing.assert_allclose(detached[name], paper[name], rtol=1e-6)
+        np.testing.assert_allclose(detached[name], paper[name], rtol=1e-12)
 
-    def gradient_norms(name, detach):
-        grads = jax.grad(lambda p: terms(p, detach)[name])(variables["params"])
-        return {part: float(optax.tree.norm(grads[part])) for part in ("encoder", "inertia")}
+    def gradients(name, detach):
+        return jax.grad(lambda *a: terms(*a, detach)[name], argnums=(0, 1, 2))(*arguments)
 
-    # The energy term sees the encodings only as a target: no encoder gradient once detached.
-    assert gradient_norms("energy", True)["encoder"] == 0.0 and gradient_norms("energy", True)["inertia"] > 0
-    assert gradient_norms("energy", False)["encoder"] > 0
-    # The rotation term still reaches the encoder through the rollout's start.
-    assert gradient_norms("latent_rotation", True)["encoder"] > 0
+    for name in ("latent_rotation", "latent_momentum", "energy"):
+        to_rotations, to_rates, to_inertia = gradients(name, True)
+        # Detached: no gradient reaches the encodings; J keeps its gradient.
+        assert float(jnp.abs(to_rotations).max()) == 0.0 and float(jnp.abs(to_rates).max()) == 0.0, name
+        if name != "latent_rotation":
+            assert float(jnp.abs(to_inertia).max()) > 0, name
+        paper_rotations, paper_rates, _ = gradients(name, False)
+        assert float(jnp.abs(paper_rotations).max() + jnp.abs(paper_rates).max()) > 0, name
 
 
 def _window_prediction(rate_scale, momentum_scale, inertia_scale):
