@@ -74,6 +74,12 @@ class ModelSpec:
       ray_decoder_width: hidden units a layer of the ray decoder.
       ray_decoder_depth: hidden layers of the ray decoder.
       ray_decoder_octaves: Fourier-feature octaves of the ray decoder's inputs (0: none).
+      predictions_train_decoder: the paper's single decoder call, in which ``L_dyn`` also
+        trains the decoder on the predicted rotations. False decodes the predictions in a
+        second call through a constant (stop-gradient) copy of the decoder with its own
+        batch statistics: ``L_dyn`` then trains the encoder and the dynamics only, and
+        ``L_ae`` no longer depends on the predictions through batch norm. Not the paper's;
+        ignored by the leaky decoder.
     """
 
     image_size: int = 28
@@ -89,6 +95,7 @@ class ModelSpec:
     ray_decoder_width: int = 64
     ray_decoder_depth: int = 3
     ray_decoder_octaves: int = 0
+    predictions_train_decoder: bool = True
 
     def __post_init__(self):
         if self.dynamics not in DYNAMICS_PARAMS:
@@ -322,6 +329,20 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
             free = jax.vmap(lambda z: baselines.neural_ode_rollout(params["neural_ode"], z[0], tau - 1)[1:])(latents)
         predicted = jnp.concatenate([encoded[:, :1], baselines.rotation_from_latent(free)], axis=1)
         fields = dict(predicted_latents=free)
+    if not spec.predictions_train_decoder and masks is None:
+        # Two decoder calls: the reconstructions train the decoder (and its statistics);
+        # the predictions pass through a constant copy of it, in their own batch norm.
+        reconstructions, decoder_stats = decode(spec, variables, encoded.reshape(-1, 3, 3), train=train)
+        frozen = {**variables, "params": {**params, "decoder": jax.lax.stop_gradient(params["decoder"])}}
+        predictions, _ = decode(spec, frozen, predicted[:, 1:].reshape(-1, 3, 3), train=train)
+        prediction = WindowPrediction(
+            encoded_rotations=encoded,
+            reconstructions=reconstructions.reshape(windows.shape),
+            predicted_rotations=predicted,
+            predictions=predictions.reshape(batch, tau - 1, *windows.shape[2:]),
+            **fields,
+        )
+        return prediction, {"encoder": encoder_stats, "decoder": decoder_stats}
     # One decoder call for reconstructions and predictions: one set of batch statistics.
     to_decode = jnp.concatenate([encoded.reshape(-1, 3, 3), predicted[:, 1:].reshape(-1, 3, 3)], axis=0)
     decode_masks = None

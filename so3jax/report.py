@@ -257,7 +257,8 @@ def method_label(spec: model.ModelSpec, config) -> str:
     """A table row's name: the dynamics, the ablation, the departures from the paper studied in issue 5, the leak.
 
     The departures named: a decoder other than the mirror, latent-term weights other than
-    the paper's, detached or relative latent terms and a window-length curriculum.
+    the paper's, detached or relative latent terms, a window-length curriculum, and a
+    decoder that L_dyn does not train.
     """
     label = {"lie_poisson": "Ours (Lie-Poisson)", "lstm": "LSTM baseline", "neural_ode": "Neural ODE baseline"}[
         spec.dynamics
@@ -275,6 +276,8 @@ def method_label(spec: model.ModelSpec, config) -> str:
         variants.append("detached latent targets")
     if config.recipe.get("relative_latent_terms", False):
         variants.append("relative latent terms")
+    if not spec.predictions_train_decoder:
+        variants.append("L_dyn does not train the decoder")
     if config.recipe.get("seq_len_curriculum", ""):
         variants.append(f"window curriculum {config.recipe.seq_len_curriculum}")
     if variants:

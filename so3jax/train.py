@@ -148,6 +148,7 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         ray_decoder_width=int(config.model.ray_decoder_width),
         ray_decoder_depth=int(config.model.ray_decoder_depth),
         ray_decoder_octaves=int(config.model.ray_decoder_octaves),
+        predictions_train_decoder=bool(config.model.predictions_train_decoder),
     )
 
 

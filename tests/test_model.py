@@ -314,3 +314,27 @@ def test_relative_latent_terms_do_not_reward_a_slower_latent_or_a_smaller_inerti
     static = static._replace(predicted_rotations=jnp.broadcast_to(static.encoded_rotations[:, :1], (1, 5, 3, 3)))
     assert float(model.loss_terms(images, static, relative_latent_terms=True)["latent_rotation"]) == pytest.approx(1.0)
     np.testing.assert_allclose(base["latent_momentum"], 0.01, rtol=1e-9)
+
+
+def test_a_decoder_that_l_dyn_does_not_train_gets_only_the_reconstructions_gradient():
+    spec = model.ModelSpec(frame_dt=1.0, predictions_train_decoder=False)
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    frames = jax.random.uniform(jax.random.key(1), (2, 3, 28, 28, 3))
+
+    @jax.jit
+    def jacobian(params):
+        def ae_and_dyn(params):
+            prediction, _ = model.predict_windows(spec, {**variables, "params": params}, frames, train=True)
+            terms = model.loss_terms(frames, prediction)
+            return jnp.stack([terms["ae"], terms["dyn"]])
+
+        return jax.jacrev(ae_and_dyn)(params)
+
+    grads = jacobian(variables["params"])
+
+    def size(tree, row):
+        return float(sum(jnp.abs(leaf[row]).sum() for leaf in jax.tree.leaves(tree)))
+
+    assert size(grads["decoder"], 1) == 0.0 and size(grads["decoder"], 0) > 0  # only L_ae trains the decoder
+    assert size(grads["encoder"], 1) > 0 and size(grads["inertia"], 1) > 0  # L_dyn still trains these
+    assert size(grads["inertia"], 0) == 0.0  # and L_ae no longer sees the predictions through batch norm

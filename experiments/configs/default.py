@@ -43,6 +43,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.model.ray_decoder_width = 64  # the ray decoder's hidden units a layer
     config.model.ray_decoder_depth = 3  # and its hidden layers
     config.model.ray_decoder_octaves = 0  # Fourier features of its inputs (0: none)
+    # The paper decodes reconstructions and predictions in one call, so L_dyn trains the
+    # decoder too; False: predictions through a stop-gradient copy (so3jax.model.ModelSpec).
+    config.model.predictions_train_decoder = True
     config.model.time_unit = "seconds"  # the paper's dt = 1e-3; "frames" measures time in frames
     config.model.solver = "rk4"
     # so3jax.layers implementations (same mathematics): "auto" takes the custom CPU
