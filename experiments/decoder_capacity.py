@@ -19,7 +19,8 @@ import numpy as np
 import optax
 from absl import app, flags
 
-from so3jax import baselines, data, model, windows
+from experiments.configs import default as default_config
+from so3jax import baselines, data, evaluate, model, windows
 from so3jax.networks import DECODER_KINDS
 
 _DATASET = flags.DEFINE_string("dataset", None, "dataset directory (datagen output)", required=True)
@@ -36,7 +37,13 @@ _EVERY = flags.DEFINE_integer("report_every", 250, "steps between validation rep
 def main(argv):
     del argv
     dataset = data.load_dataset(_DATASET.value)
-    splits = windows.split_trajectories(dataset.images.shape[0], test_fraction=0.2, val_fraction=0.1, seed=17)
+    defaults = default_config.get_config()  # the split every training config uses
+    splits = windows.split_trajectories(
+        dataset.images.shape[0],
+        test_fraction=defaults.dataset.test_fraction,
+        val_fraction=defaults.dataset.val_fraction,
+        seed=defaults.seed,
+    )
     size = dataset.images.shape[2]
     spec = model.ModelSpec(
         image_size=size, decoder_kind=_KIND.value, conv_impl="matmul_vjp", conv_chunk_size=80,
@@ -50,7 +57,7 @@ def main(argv):
     val_latents = baselines.latent_from_rotation(
         jnp.asarray(np.asarray(dataset.rotations[splits["val"]], np.float32).reshape(-1, 3, 3)[val_pick])
     )
-    mean_image = train_images[:: max(1, len(train_images) // 5000)].astype(np.float32).mean(0) / 255
+    mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
     mean_mse = float(jnp.mean((val_images - mean_image) ** 2))
 
     variables = decoder.init(jax.random.key(0), val_latents[:2], train=False)

@@ -79,7 +79,7 @@ class ModelSpec:
         second call through a constant (stop-gradient) copy of the decoder with its own
         batch statistics: ``L_dyn`` then trains the encoder and the dynamics only, and
         ``L_ae`` no longer depends on the predictions through batch norm. Not the paper's;
-        ignored by the leaky decoder.
+        not with the leaky decoder, whose unpooling needs the single call.
     """
 
     image_size: int = 28
@@ -100,6 +100,11 @@ class ModelSpec:
     def __post_init__(self):
         if self.dynamics not in DYNAMICS_PARAMS:
             raise ValueError(f"dynamics must be one of {sorted(DYNAMICS_PARAMS)}, got {self.dynamics!r}")
+        if self.unpool_with_ground_truth_indices and not self.predictions_train_decoder:
+            raise ValueError(
+                "unpool_with_ground_truth_indices needs predictions_train_decoder=True (one decoder call unpools "
+                "reconstructions and predictions alike)"
+            )
         if self.unpool_with_ground_truth_indices and self.decoder_kind != "mirror":
             raise ValueError(
                 "unpool_with_ground_truth_indices needs decoder_kind='mirror' (it unpools the encoder's pools), "
@@ -119,11 +124,10 @@ class WindowPrediction(NamedTuple):
       predicted_rotations: ``(B, tau, 3, 3)`` predicted rotations (``t = 0`` is ``R_enc_0``).
       predictions: ``(B, tau - 1, H, W, 3)`` frames ``t = 1 ..`` decoded from predictions.
       predicted_momenta: ``(B, tau, 3)`` rollout ``pi_t``.
-      encoded_momenta: ``(B, tau - 1, 3)`` ``J Omega(R_enc_t, R_enc_{t+1})``.
       inverse_inertia: ``(3, 3)`` learned ``J^-1``.
+      predicted_latents: ``(B, tau - 1, 6)`` a baseline's free latents for ``t = 1 ..``.
       encoded_rates: ``(B, tau - 1, 3)`` ``Omega(R_enc_t, R_enc_{t+1})``.
       inertia_tensor: ``(3, 3)`` learned ``J``.
-      predicted_latents: ``(B, tau - 1, 6)`` a baseline's free latents for ``t = 1 ..``.
     """
 
     encoded_rotations: jax.Array
@@ -131,11 +135,15 @@ class WindowPrediction(NamedTuple):
     predicted_rotations: jax.Array
     predictions: jax.Array
     predicted_momenta: jax.Array | None = None
-    encoded_momenta: jax.Array | None = None
     inverse_inertia: jax.Array | None = None
     predicted_latents: jax.Array | None = None
     encoded_rates: jax.Array | None = None
     inertia_tensor: jax.Array | None = None
+
+    @property
+    def encoded_momenta(self) -> jax.Array | None:
+        """``(B, tau - 1, 3)`` ``J Omega(R_enc_t, R_enc_{t+1})`` (None for the baselines)."""
+        return None if self.encoded_rates is None else self.encoded_rates @ self.inertia_tensor.T
 
 
 def networks(spec: ModelSpec) -> tuple[Encoder, Decoder]:
@@ -318,8 +326,8 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
         states = rollout(start.q, start.pi)
         predicted = so3.quaternion_to_rotation(states.q)
         fields = dict(
-            predicted_momenta=states.pi, encoded_momenta=omegas @ inertia_tensor.T, inverse_inertia=inverse_inertia,
-            encoded_rates=omegas, inertia_tensor=inertia_tensor,
+            predicted_momenta=states.pi, inverse_inertia=inverse_inertia, encoded_rates=omegas,
+            inertia_tensor=inertia_tensor,
         )  # fmt: skip
     else:
         latents = baselines.latent_from_rotation(encoded)
@@ -329,38 +337,31 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
             free = jax.vmap(lambda z: baselines.neural_ode_rollout(params["neural_ode"], z[0], tau - 1)[1:])(latents)
         predicted = jnp.concatenate([encoded[:, :1], baselines.rotation_from_latent(free)], axis=1)
         fields = dict(predicted_latents=free)
-    if not spec.predictions_train_decoder and masks is None:
-        # Two decoder calls: the reconstructions train the decoder (and its statistics);
-        # the predictions pass through a constant copy of it, in their own batch norm.
-        reconstructions, decoder_stats = decode(spec, variables, encoded.reshape(-1, 3, 3), train=train)
-        frozen = {**variables, "params": {**params, "decoder": jax.lax.stop_gradient(params["decoder"])}}
-        predictions, _ = decode(spec, frozen, predicted[:, 1:].reshape(-1, 3, 3), train=train)
-        prediction = WindowPrediction(
-            encoded_rotations=encoded,
-            reconstructions=reconstructions.reshape(windows.shape),
-            predicted_rotations=predicted,
-            predictions=predictions.reshape(batch, tau - 1, *windows.shape[2:]),
-            **fields,
-        )
-        return prediction, {"encoder": encoder_stats, "decoder": decoder_stats}
-    # One decoder call for reconstructions and predictions: one set of batch statistics.
-    to_decode = jnp.concatenate([encoded.reshape(-1, 3, 3), predicted[:, 1:].reshape(-1, 3, 3)], axis=0)
-    decode_masks = None
-    if masks is not None:
-        # The leak: predicted frame t is unpooled with the indices of ground-truth frame t.
-        def with_predicted_steps(mask):
-            steps = mask.reshape(batch, tau, *mask.shape[1:])[:, 1:].reshape(-1, *mask.shape[1:])
-            return jnp.concatenate([mask, steps], axis=0)
+    encoded_flat, predicted_flat = encoded.reshape(-1, 3, 3), predicted[:, 1:].reshape(-1, 3, 3)
+    if spec.predictions_train_decoder:
+        # One decoder call for reconstructions and predictions: one set of batch statistics.
+        decode_masks = None
+        if masks is not None:
+            # The leak: predicted frame t is unpooled with the indices of ground-truth frame t.
+            def with_predicted_steps(mask):
+                steps = mask.reshape(batch, tau, *mask.shape[1:])[:, 1:].reshape(-1, *mask.shape[1:])
+                return jnp.concatenate([mask, steps], axis=0)
 
-        decode_masks = jax.tree.map(with_predicted_steps, masks)
-    decoded, decoder_stats = decode(spec, variables, to_decode, train=train, pool_masks=decode_masks)
-    reconstructions = decoded[: batch * tau].reshape(windows.shape)
-    predictions = decoded[batch * tau :].reshape(batch, tau - 1, *windows.shape[2:])
+            decode_masks = jax.tree.map(with_predicted_steps, masks)
+        to_decode = jnp.concatenate([encoded_flat, predicted_flat], axis=0)
+        decoded, decoder_stats = decode(spec, variables, to_decode, train=train, pool_masks=decode_masks)
+        reconstructions, predictions = decoded[: batch * tau], decoded[batch * tau :]
+    else:
+        # Two calls: the reconstructions train the decoder (and its statistics); the
+        # predictions pass through a constant copy of it, in their own batch norm.
+        reconstructions, decoder_stats = decode(spec, variables, encoded_flat, train=train)
+        frozen = {**variables, "params": {**params, "decoder": jax.lax.stop_gradient(params["decoder"])}}
+        predictions, _ = decode(spec, frozen, predicted_flat, train=train)
     prediction = WindowPrediction(
         encoded_rotations=encoded,
-        reconstructions=reconstructions,
+        reconstructions=reconstructions.reshape(windows.shape),
         predicted_rotations=predicted,
-        predictions=predictions,
+        predictions=predictions.reshape(batch, tau - 1, *windows.shape[2:]),
         **fields,
     )
     return prediction, {"encoder": encoder_stats, "decoder": decoder_stats}
@@ -415,9 +416,7 @@ def loss_terms(
         terms["latent_vector"] = latent_vector_loss(encoded_latents, prediction.predicted_latents)
         return terms
     terms["latent_rotation"] = latent_rotation_loss(encoded_rotations[:, 1:], prediction.predicted_rotations[:, 1:])
-    encoded_momenta = prediction.encoded_momenta
-    if detach_latent_targets:
-        encoded_momenta = target(prediction.encoded_rates) @ prediction.inertia_tensor.T
+    encoded_momenta = target(prediction.encoded_rates) @ prediction.inertia_tensor.T  # J keeps its gradient
     # Encoded momenta exist for t = 0 .. tau-2; t = 0 is the rollout's own start.
     terms["latent_momentum"] = latent_momentum_loss(encoded_momenta[:, 1:], prediction.predicted_momenta[:, 1:-1])
     terms["energy"] = energy_loss(encoded_momenta, prediction.inverse_inertia)

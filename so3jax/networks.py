@@ -29,7 +29,7 @@ renderer's symmetry: rolling ``R`` by 90 degrees about the view axis rotates the
 image by 90 degrees, exactly (tested).
 """
 
-from typing import Literal
+from typing import Literal, get_args
 
 import flax.linen as nn
 import jax
@@ -43,7 +43,7 @@ Images = Float[Array, "batch height width 3"]
 Latents = Float[Array, "batch 6"]
 
 DecoderKind = Literal["mirror", "upsample", "ray"]
-DECODER_KINDS = ("mirror", "upsample", "ray")
+DECODER_KINDS = get_args(DecoderKind)
 
 
 def encoder_feature_size(image_size: int) -> int:

@@ -117,6 +117,11 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             "config.model.unpool_with_ground_truth_indices needs config.model.decoder_kind='mirror', "
             f"got {config.model.decoder_kind!r}"
         )
+    if config.model.unpool_with_ground_truth_indices and not config.model.predictions_train_decoder:
+        raise ValueError(
+            "config.model.unpool_with_ground_truth_indices needs config.model.predictions_train_decoder=True "
+            "(one decoder call unpools reconstructions and predictions alike)"
+        )
     fractions = (config.dataset.test_fraction, config.dataset.val_fraction)
     if not (0 <= fractions[0] < 1 and 0 <= fractions[1] < 1 and sum(fractions) < 1):
         raise ValueError(

@@ -208,6 +208,8 @@ def test_the_leaky_decoder_is_an_explicit_mirror_only_opt_in():
     assert model.ModelSpec().unpool_with_ground_truth_indices is False
     with pytest.raises(ValueError, match="needs decoder_kind='mirror'"):
         model.ModelSpec(decoder_kind="upsample", unpool_with_ground_truth_indices=True)
+    with pytest.raises(ValueError, match="needs predictions_train_decoder=True"):
+        model.ModelSpec(unpool_with_ground_truth_indices=True, predictions_train_decoder=False)
     with pytest.raises(ValueError, match="dynamics must be one of"):
         model.ModelSpec(dynamics="gru")
 
@@ -252,7 +254,7 @@ def test_detached_latent_targets_keep_the_values_and_stop_only_the_encoded_sides
     def terms(encoded_rotations, encoded_rates, inertia_tensor, detach):
         prediction = base._replace(
             encoded_rotations=encoded_rotations, encoded_rates=encoded_rates, inertia_tensor=inertia_tensor,
-            encoded_momenta=encoded_rates @ inertia_tensor.T, inverse_inertia=jnp.linalg.inv(inertia_tensor),
+            inverse_inertia=jnp.linalg.inv(inertia_tensor),
         )  # fmt: skip
         return model.loss_terms(images, prediction, detach_latent_targets=detach)
 
@@ -284,11 +286,12 @@ def _window_prediction(rate_scale, momentum_scale, inertia_scale):
     predicted = ScipyRotation.from_rotvec(rate_scale * 0.05 * steps * (axis_enc + 0.1 * axis_pred)).as_matrix()
     momenta = momentum_scale * rng.normal(size=(1, 5, 3))
     images = jnp.zeros((1, 5, 2, 2, 3))
+    inverse_inertia = jnp.diag(jnp.array([1.0, 2.0, 3.0])) / inertia_scale
     return model.WindowPrediction(
         encoded_rotations=jnp.asarray(encoded[None]), reconstructions=images,
         predicted_rotations=jnp.asarray(predicted[None]), predictions=images[:, 1:],
-        predicted_momenta=jnp.asarray(momenta * 1.1), encoded_momenta=jnp.asarray(momenta[:, :4]),
-        inverse_inertia=jnp.diag(jnp.array([1.0, 2.0, 3.0])) / inertia_scale,
+        predicted_momenta=jnp.asarray(momenta * 1.1), inverse_inertia=inverse_inertia,
+        encoded_rates=jnp.asarray(momenta[:, :4]) @ inverse_inertia.T, inertia_tensor=jnp.linalg.inv(inverse_inertia),
     )  # fmt: skip
 
 

@@ -38,7 +38,7 @@ def get_config() -> ml_collections.ConfigDict:
 
     config.model = ml_collections.ConfigDict()
     # "mirror": the paper's shapes; "upsample"; "ray": a per-pixel MLP on the body-frame
-    # viewing ray (not the paper's; so3jax/networks.py, configs/ray_decoder.py).
+    # viewing ray (not the paper's; so3jax/networks.py, BUILD_NOTES.md "Learning in a CPU budget").
     config.model.decoder_kind = "mirror"
     config.model.ray_decoder_width = 64  # the ray decoder's hidden units a layer
     config.model.ray_decoder_depth = 3  # and its hidden layers
