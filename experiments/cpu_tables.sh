@@ -5,11 +5,14 @@
 # Re-running resumes: finished runs are only re-evaluated.
 #   experiments/cpu_tables.sh [RUNS_DIR]                               (default runs/cpu)
 #   DATASETS="uniform_prism" METHODS="model" STEPS=4000 experiments/cpu_tables.sh runs/cpu_4000
+# JOBS=2 trains two runs at a time. The runs are independent and each is deterministic,
+# so only the wall time changes: two 2000-step runs sharing 2 cores take ~19 min each.
 set -euo pipefail
 RUNS=${1:-runs/cpu}
 PY=${PY:-.venv/bin/python}
 DATASETS=${DATASETS:-uniform_prism uniform_cube nu_prism nu_cube}
 METHODS=${METHODS:-model lstm neural_ode no_dyn}
+JOBS=${JOBS:-1}
 STEPS_FLAG=()
 [[ -n "${STEPS:-}" ]] && STEPS_FLAG=(--config.training.num_steps="$STEPS")
 config_for() {  # method dataset -> config argument
@@ -19,16 +22,40 @@ config_for() {  # method dataset -> config argument
     *) echo "unknown method '$1' (model, lstm, neural_ode, no_dyn, leaky_decoder)" >&2; exit 2 ;;
   esac
 }
-workdirs=()
+run_one() {  # method dataset workdir
+  local start config
+  config=$(config_for "$1" "$2")
+  start=$(date +%s)
+  "$PY" -m experiments.run --config="$config" --workdir="$3" "${STEPS_FLAG[@]}"
+  echo "$2 $1: trained in $(( ($(date +%s) - start) / 60 )) min (JOBS=$JOBS)" | tee -a "$RUNS/train_minutes.txt"
+  "$PY" -m experiments.evaluate --workdir="$3"
+}
+# Check every method name and make every dataset first, so parallel runs never race to
+# generate the same one.
+for method in $METHODS; do config_for "$method" uniform_prism > /dev/null; done
+mkdir -p "$RUNS"
 for dataset in $DATASETS; do
-  for method in $METHODS; do
+  "$PY" -c "import sys; from experiments import datasets; from experiments.configs import cpu
+print(datasets.ensure_dataset(cpu.get_config(sys.argv[1])))" "$dataset"
+done
+workdirs=()
+pids=()
+# Method-major, so with JOBS > 1 every dataset's model run comes first.
+for method in $METHODS; do
+  for dataset in $DATASETS; do
     workdir="$RUNS/$dataset/$method"
-    config=$(config_for "$method" "$dataset")
-    start=$(date +%s)
-    "$PY" -m experiments.run --config="$config" --workdir="$workdir" "${STEPS_FLAG[@]}"
-    echo "$dataset $method: trained in $(( ($(date +%s) - start) / 60 )) min" | tee -a "$RUNS/train_minutes.txt"
-    "$PY" -m experiments.evaluate --workdir="$workdir"
     workdirs+=("$workdir")
+    if (( JOBS > 1 )); then
+      mkdir -p "$RUNS/$dataset"
+      run_one "$method" "$dataset" "$workdir" > "$workdir.log" 2>&1 &
+      pids+=($!)
+      while (( $(jobs -rp | wc -l) >= JOBS )); do wait -n || true; done
+    else
+      run_one "$method" "$dataset" "$workdir"
+    fi
   done
 done
+status=0
+for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+(( status == 0 )) || { echo "a run failed; see $RUNS/*/*.log" >&2; exit 1; }
 "$PY" -m experiments.table --workdirs "$(IFS=,; echo "${workdirs[*]}")"
