@@ -9,7 +9,9 @@ last frame", "mean training image"), each run's budget, and its autoencoder floo
 test MSE of ``D(E(I_t))`` on the scored frames: what a perfect latent prediction through
 that run's decoder would score). The ablation table sets each model run beside its run without
 L_dyn. A per-horizon table shows the test error at a few horizons, and the latent table
-the learned inertia and latent speed. Rows that use the paper's leaky decoder are marked
+the learned inertia and latent speed. The paired table subtracts each dataset's first run
+trajectory by trajectory (the runs of a dataset score the same trajectories), with the
+standard error of the mean difference. Rows that use the paper's leaky decoder are marked
 with a dagger: their frames are unpooled with the ground truth's pooling indices, so they
 are not predictions.
 """
@@ -17,6 +19,7 @@ are not predictions.
 import json
 import pathlib
 
+import numpy as np
 from absl import app, flags
 
 _WORKDIRS = flags.DEFINE_list(
@@ -156,6 +159,60 @@ def horizon_table(results: list[dict], split: str = "test") -> str:
     return "\n".join(header + lines)
 
 
+def _per_trajectory(result: dict, split: str, key: str) -> np.ndarray:
+    row = result["pixel_mse"][split][key]
+    if "per_trajectory" not in row:
+        raise ValueError(
+            f"{result['workdir']}/eval.json has no per-trajectory {split} errors: re-run experiments.evaluate"
+        )
+    return np.asarray(row["per_trajectory"], np.float64)
+
+
+def paired_table(results: list[dict], split: str = "test") -> str:
+    """Each run against the first run of its dataset, trajectory by trajectory.
+
+    The runs of a dataset score the same trajectories, so the difference of their
+    per-trajectory means spreads far less than either: its standard error, not the rows'
+    std over trajectories, says whether one method beats another. The reference rows are
+    compared too. Positive differences mean the first run is better.
+
+    Raises:
+      ValueError: an eval.json lacks per-trajectory errors, or two runs of a dataset
+        scored different trajectories (their repeat-last-frame errors differ).
+    """
+    _check_split(results, split)
+    header = [
+        f"| Dataset | Method | minus the first run ({split}) | ± standard error | first run better on |",
+        "|---|---|---|---|---|",
+    ]
+    lines = []
+    by_dataset: dict[str, list[dict]] = {}
+    for result in results:
+        by_dataset.setdefault(dataset_name(result), []).append(result)
+    for name, (first, *others) in by_dataset.items():
+        base = _per_trajectory(first, split, "prediction")
+        repeat = _per_trajectory(first, split, "repeat_last_frame")
+        compared = []
+        for other in others:
+            other_repeat = _per_trajectory(other, split, "repeat_last_frame")
+            if other_repeat.shape != repeat.shape or not np.allclose(other_repeat, repeat, rtol=1e-6, atol=1e-9):
+                raise ValueError(
+                    f"{other['workdir']} and {first['workdir']} scored different {split} trajectories "
+                    "(their repeat-last-frame errors differ): a paired comparison needs one split"
+                )
+            compared.append((label(other), _per_trajectory(other, split, "prediction")))
+        compared += [(text, _per_trajectory(first, split, key)) for key, text in REFERENCE_ROWS.items()]
+        lines.append(f"| {name} | {label(first)} (the first run) | 0 | – | – |")
+        for text, errors in compared:
+            difference = errors - base
+            standard_error = difference.std(ddof=1) / np.sqrt(len(difference)) if len(difference) > 1 else np.nan
+            lines.append(
+                f"| {name} | {text} | {difference.mean():+.2f} | {standard_error:.2f} | "
+                f"{int((difference > 0).sum())} of {len(difference)} |"
+            )
+    return "\n".join(header + lines)
+
+
 def latent_table(results: list[dict], split: str = "test") -> str:
     """Learned vs true normalised moments and the latent speed of each run."""
     header = [
@@ -211,6 +268,11 @@ def main(argv):
         )
     except ValueError as error:
         raise app.UsageError(str(error)) from None
+    try:
+        paired = paired_table(results, split)
+    except ValueError as error:  # older eval.json files: the other tables still print
+        paired = f"(not printed: {error})"
+    tables += (f"Paired differences: each run minus the first run of its dataset ({split} split)\n\n" + paired,)
     print("\n\n".join(tables) + "\n")
     if any(r["method"]["leaky_decoder"] for r in results):
         print(LEAK_NOTE)

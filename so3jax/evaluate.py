@@ -224,7 +224,9 @@ def summarise(per_step_mse: np.ndarray) -> dict:
     Returns:
       ``mean`` (over trajectories of each trajectory's mean over scored steps), ``std``
       (over trajectories of that mean), ``per_step_mean`` and ``per_step_std`` (``H``
-      lists over trajectories) and ``num_trajectories``.
+      lists over trajectories), ``per_trajectory`` (each trajectory's mean, in split
+      order, so two runs on one split can be compared trajectory by trajectory) and
+      ``num_trajectories``.
     """
     scaled = np.asarray(per_step_mse, np.float64) * MSE_SCALE
     per_trajectory = scaled.mean(axis=1)
@@ -233,6 +235,7 @@ def summarise(per_step_mse: np.ndarray) -> dict:
         "std": float(per_trajectory.std()),
         "per_step_mean": scaled.mean(axis=0).tolist(),
         "per_step_std": scaled.std(axis=0).tolist(),
+        "per_trajectory": per_trajectory.tolist(),
         "num_trajectories": int(scaled.shape[0]),
     }
 

@@ -55,6 +55,7 @@ def test_a_model_that_returns_the_truth_scores_zero_and_the_reference_rows_match
     assert summary["mean"] == pytest.approx(1e3 * repeat.mean(axis=1).mean(), rel=1e-5)
     assert summary["std"] == pytest.approx(1e3 * repeat.mean(axis=1).std(), rel=1e-5)
     assert len(summary["per_step_mean"]) == 4 and summary["num_trajectories"] == 5
+    np.testing.assert_allclose(summary["per_trajectory"], 1e3 * repeat.mean(axis=1), rtol=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -174,12 +175,62 @@ def test_the_table_prints_the_run_with_reference_rows(evaluated_workdir):
     assert f"{test_row['mean']:.2f} ± {test_row['std']:.2f}" in table
     assert "repeat last conditioning frame (reference)" in table and "mean training image (reference)" in table
     assert "Ablation" in table and "Latent space" in table
+    repeat_gap = np.mean(
+        np.asarray(result["pixel_mse"]["test"]["repeat_last_frame"]["per_trajectory"])
+        - np.asarray(test_row["per_trajectory"])
+    )
+    assert "Paired differences" in table and f"| {repeat_gap:+.2f} |" in table
     val_table = subprocess.run(
         [sys.executable, "-m", "experiments.table", "--split=val", f"--workdirs={workdir}"],
         cwd=REPO, check=True, capture_output=True, text=True,
     ).stdout  # fmt: skip
     val_row = result["pixel_mse"]["val"]["prediction"]
     assert "| Val | AE floor (val) |" in val_table and f"{val_row['mean']:.2f} ± {val_row['std']:.2f}" in val_table
+
+
+def _table_result(workdir, label, prediction, repeat, preset="uniform_prism"):
+    def row(values):
+        return {"mean": float(np.mean(values)), "std": float(np.std(values)), "per_trajectory": list(values)}
+
+    return {
+        "workdir": workdir,
+        "dataset": {"preset": preset, "num_trajectories": 1000},
+        "method": {"label": label, "leaky_decoder": False},
+        "pixel_mse": {
+            "test": {
+                "prediction": row(prediction), "repeat_last_frame": row(repeat),
+                "mean_training_image": row(np.full_like(repeat, 60.0)),
+            }
+        },
+    }  # fmt: skip
+
+
+def test_the_paired_table_matches_scipys_paired_t_test_and_refuses_unpaired_runs():
+    from scipy import stats
+
+    from experiments import table
+
+    rng = np.random.default_rng(3)
+    repeat = rng.uniform(40, 90, size=50)
+    model_errors = rng.uniform(20, 80, size=50)
+    baseline_errors = model_errors + rng.normal(1.5, 4.0, size=50)  # correlated with the model's
+    results = [
+        _table_result("runs/m", "Ours", model_errors, repeat),
+        _table_result("runs/b", "LSTM", baseline_errors, repeat),
+    ]
+    text = table.paired_table(results)
+    difference = baseline_errors - model_errors
+    t = stats.ttest_rel(baseline_errors, model_errors).statistic
+    line = next(line for line in text.splitlines() if "| LSTM |" in line)
+    assert f"| {difference.mean():+.2f} | {difference.mean() / t:.2f} | {int((difference > 0).sum())} of 50 |" in line
+    assert f"| {np.mean(repeat - model_errors):+.2f} |" in text  # the reference rows are paired too
+    # Another split (other trajectories) or an old eval.json cannot be paired.
+    shuffled = _table_result("runs/x", "LSTM", baseline_errors, repeat[::-1])
+    with pytest.raises(ValueError, match="runs/x and runs/m scored different test trajectories"):
+        table.paired_table([results[0], shuffled])
+    del results[1]["pixel_mse"]["test"]["prediction"]["per_trajectory"]
+    with pytest.raises(ValueError, match="runs/b/eval.json has no per-trajectory test errors"):
+        table.paired_table(results)
 
 
 def test_evaluating_a_directory_without_a_run_names_what_is_missing(tmp_path):
