@@ -5,8 +5,10 @@
 # Re-running resumes: finished runs are only re-evaluated.
 #   experiments/cpu_tables.sh [RUNS_DIR]                               (default runs/cpu)
 #   DATASETS="uniform_prism" METHODS="model" STEPS=4000 experiments/cpu_tables.sh runs/cpu_4000
-# JOBS=2 trains two runs at a time. The runs are independent and each is deterministic,
-# so only the wall time changes: two 2000-step runs sharing 2 cores take ~19 min each.
+# JOBS=N trains N runs at a time, each logging to RUNS_DIR/<dataset>/<method>.log. The
+# runs are independent and each is deterministic, so only the wall time changes. On 2
+# cores it buys nothing: two 2000-step runs side by side took 25 min each (2026-12-16),
+# what two in a row take. It is for machines with more cores than one run uses.
 set -euo pipefail
 RUNS=${1:-runs/cpu}
 PY=${PY:-.venv/bin/python}
