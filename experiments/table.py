@@ -213,6 +213,37 @@ def paired_table(results: list[dict], split: str = "test") -> str:
     return "\n".join(header + lines)
 
 
+def below_from(errors, reference) -> int | None:
+    """The first step (1-based) from which ``errors`` stays below ``reference`` to the end."""
+    below = np.asarray(errors) < np.asarray(reference)
+    if not below[-1]:
+        return None
+    return int(len(below) - np.argmin(below[::-1]) + 1) if not below.all() else 1
+
+
+def targets_table(results: list[dict], split: str = "test") -> str:
+    """Issue 5's targets for each run: horizons, latent speed, inertia."""
+    _check_split(results, split)
+    header = [
+        "| Dataset | Method | 30-step / repeat-last | below repeat-last from step | latent speed / true "
+        "| moments: max rel. error | alignment residual (rad) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    lines = []
+    for r in results:
+        rows, latent = r["pixel_mse"][split], latent_of(r, split)
+        step = below_from(rows["prediction"]["per_step_mean"], rows["repeat_last_frame"]["per_step_mean"])
+        inertia = latent.get("inertia")
+        lines.append(
+            f"| {dataset_name(r)} | {label(r)} | {rows['prediction']['mean'] / rows['repeat_last_frame']['mean']:.2f} | "
+            f"{'never' if step is None else step} | "
+            f"{latent['encoded_rad_per_frame'] / latent['true_rad_per_frame']:.2f} | "
+            f"{'–' if not inertia else format(inertia['max_relative_error'], '.0%')} | "
+            f"{latent['alignment']['residual_rad']:.2f} |"
+        )
+    return "\n".join(header + lines)
+
+
 def latent_table(results: list[dict], split: str = "test") -> str:
     """Learned vs true normalised moments and the latent speed of each run."""
     header = [
@@ -265,6 +296,8 @@ def main(argv):
             f"Ablation: without L_dyn ({split} split)\n\n" + ablation_table(results, split),
             f"Error per predicted step ({split} split)\n\n" + horizon_table(results, split),
             f"Latent space ({split} split)\n\n" + latent_table(results, split),
+            f"Issue 5's targets ({split} split; met: < 1, <= 5, within 0.9-1.1, <= 10 %)\n\n"
+            + targets_table(results, split),
         )
     except ValueError as error:
         raise app.UsageError(str(error)) from None

@@ -233,6 +233,30 @@ def test_the_paired_table_matches_scipys_paired_t_test_and_refuses_unpaired_runs
         table.paired_table(results)
 
 
+@pytest.mark.parametrize(
+    "errors, expected",
+    [([1, 5, 1, 1], 3), ([1, 1, 1, 1], 1), ([3, 3, 3, 1], 4), ([1, 1, 1, 3], None), ([3, 1, 3, 1], 4)],
+)
+def test_below_from_is_the_first_step_that_stays_below_to_the_end(errors, expected):
+    from experiments import table
+
+    assert table.below_from(errors, [2, 2, 2, 2]) == expected
+
+
+def test_the_targets_table_states_each_target_of_a_run():
+    from experiments import table
+
+    result = _table_result("runs/m", "Ours", np.array([30.0, 50.0]), np.array([80.0, 120.0]))
+    result["pixel_mse"]["test"]["prediction"]["per_step_mean"] = [20.0, 30.0, 10.0, 40.0]
+    result["pixel_mse"]["test"]["repeat_last_frame"]["per_step_mean"] = [5.0, 25.0, 50.0, 60.0]
+    result["latent"] = {
+        "encoded_rad_per_frame": 0.075, "true_rad_per_frame": 0.068, "alignment": {"residual_rad": 1.86},
+        "inertia": {"max_relative_error": 0.46},
+    }  # fmt: skip
+    line = table.targets_table([result]).splitlines()[-1]
+    assert line == "| uniform_prism (1000 traj.) | Ours | 0.40 | 3 | 1.10 | 46% | 1.86 |"
+
+
 def test_evaluating_a_directory_without_a_run_names_what_is_missing(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "experiments.evaluate", f"--workdir={tmp_path}"],
