@@ -7,7 +7,7 @@
 #   DATASETS="uniform_prism" METHODS="model" STEPS=4000 experiments/cpu_tables.sh runs/cpu_4000
 # JOBS=N trains N runs at a time, each logging to RUNS_DIR/<dataset>/<method>.log. The
 # runs are independent and each is deterministic, so only the wall time changes. On 2
-# cores it buys nothing: two 2000-step runs side by side took 25 min each (2026-12-16),
+# cores it buys nothing: two 2000-step runs side by side took 23-26 min each (2026-12-16),
 # what two in a row take. It is for machines with more cores than one run uses.
 set -euo pipefail
 RUNS=${1:-runs/cpu}

@@ -5,7 +5,7 @@
 #
 #   experiments/gpu_tables.sh prepare     here, with the network: wheels into .whl/ and the
 #                                         GL loader .debs into .gl/ (both git-ignored via
-#                                         .git/info/exclude), ~22 MiB in all
+#                                         .git/info/exclude), ~22 MB in all
 #   experiments/gpu_tables.sh run         there, through the device tool:
 #       run(command="experiments/gpu_tables.sh run", carry=[".whl", ".gl"], timeout_s=570)
 #
@@ -73,11 +73,11 @@ run() {
   fi
   export PYTHONUNBUFFERED=1
   "$py" -m experiments.benchmark_train_step --batch_sizes="$BENCH_BATCH" --seq_len=10 --repeats=5 | tee -a "$out/benchmark.txt"
-  local step_s steps
+  local step_s steps num_methods
+  num_methods=$(wc -w <<< "$METHODS")
   step_s=$(tail -1 "$out/benchmark.txt" | awk '{print $3}')
-  steps=$("$py" -c "import sys; n = int(float(sys.argv[1]) * 0.7 / (float(sys.argv[2]) * int(sys.argv[3])) // 500 * 500)
-print(max(int(sys.argv[5]), min(int(sys.argv[4]), n)))" "$TRAIN_SECONDS" "$step_s" "$(wc -w <<< "$METHODS")" \
-    "$MAX_STEPS" "$MIN_STEPS")
+  steps=$(awk -v t="$TRAIN_SECONDS" -v s="$step_s" -v n="$num_methods" -v lo="$MIN_STEPS" -v hi="$MAX_STEPS" \
+    'BEGIN { k = int(t * 0.7 / (s * n) / 500) * 500; print (k < lo ? lo : (k > hi ? hi : k)) }')
   echo "median step ${step_s} s at batch $BENCH_BATCH: $steps steps a method" | tee -a "$out/benchmark.txt"
   local workdirs=()
   for method in $METHODS; do
@@ -86,7 +86,7 @@ print(max(int(sys.argv[5]), min(int(sys.argv[4]), n)))" "$TRAIN_SECONDS" "$step_
     # A run cut short by the limit keeps its last checkpoint (every 1000 steps), which
     # evaluate then scores; its eval.json says at which step.
     # shellcheck disable=SC2086
-    timeout "$(( TRAIN_SECONDS / $(wc -w <<< "$METHODS") * 2 ))" "$py" -m experiments.run \
+    timeout "$(( TRAIN_SECONDS / num_methods * 2 ))" "$py" -m experiments.run \
       --config="$(config_for "$method")" --workdir="$workdir" --config.training.num_steps="$steps" $EXTRA_FLAGS \
       || echo "$method: training stopped early (exit $?)" | tee -a "$out/benchmark.txt"
     "$py" -m experiments.evaluate --workdir="$workdir" || echo "$method: no checkpoint to evaluate" >&2

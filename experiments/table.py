@@ -82,12 +82,17 @@ def latent_of(result: dict, split: str) -> dict:
     return latent
 
 
+def _by_dataset(results: list[dict]) -> dict[str, list[dict]]:
+    """The runs grouped by dataset, in their order."""
+    groups: dict[str, list[dict]] = {}
+    for result in results:
+        groups.setdefault(dataset_name(result), []).append(result)
+    return groups
+
+
 def _rows(results: list[dict], split: str) -> list[str]:
     lines = []
-    by_dataset: dict[str, list[dict]] = {}
-    for result in results:
-        by_dataset.setdefault(dataset_name(result), []).append(result)
-    for name, group in by_dataset.items():
+    for name, group in _by_dataset(results).items():
         for result in group:
             mse = result["pixel_mse"]
             lines.append(
@@ -186,10 +191,7 @@ def paired_table(results: list[dict], split: str = "test") -> str:
         "|---|---|---|---|---|",
     ]
     lines = []
-    by_dataset: dict[str, list[dict]] = {}
-    for result in results:
-        by_dataset.setdefault(dataset_name(result), []).append(result)
-    for name, (first, *others) in by_dataset.items():
+    for name, (first, *others) in _by_dataset(results).items():
         base = _per_trajectory(first, split, "prediction")
         repeat = _per_trajectory(first, split, "repeat_last_frame")
         compared = []
@@ -215,10 +217,11 @@ def paired_table(results: list[dict], split: str = "test") -> str:
 
 def below_from(errors, reference) -> int | None:
     """The first step (1-based) from which ``errors`` stays below ``reference`` to the end."""
-    below = np.asarray(errors) < np.asarray(reference)
-    if not below[-1]:
-        return None
-    return int(len(below) - np.argmin(below[::-1]) + 1) if not below.all() else 1
+    not_below = np.flatnonzero(np.asarray(errors) >= np.asarray(reference))
+    if not len(not_below):
+        return 1
+    step = int(not_below[-1]) + 2  # the step after the last one not below
+    return step if step <= len(errors) else None
 
 
 def targets_table(results: list[dict], split: str = "test") -> str:
