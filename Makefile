@@ -33,8 +33,11 @@ bench: $(STAMP)
 	$(PY) -m datagen.benchmark
 	$(PY) -m experiments.benchmark_train_step
 
+# One worker a core (at most 4), one test file a worker: module fixtures (the trained
+# workdir of test_evaluate.py) are built once, and the workers share the session's XLA
+# compilation cache (tests/conftest.py), so a program compiled by one is loaded by the other.
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --numprocesses=auto --maxprocesses=4 --dist=loadfile
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check so3jax experiments datagen tests

@@ -4,7 +4,9 @@ Tests run in float32 (the precision the model trains in) unless they compare aga
 float64 reference: those take the `x64` fixture or enter `jax.enable_x64(True)`.
 """
 
+import atexit
 import os
+import shutil
 import tempfile
 
 import jax
@@ -23,7 +25,12 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 # Runs of the same config in one session (resume tests, subprocesses) compile identical
 # programs; a session-wide persistent compilation cache compiles each of them once.
-_COMPILATION_CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="so3jax-xla-cache-"))
+# The first process to load this file (pytest itself, or its xdist controller) makes the
+# cache and removes it at exit; xdist workers and the tests' subprocesses inherit it.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="so3jax-xla-cache-")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+_COMPILATION_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"]
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 jax.config.update("jax_compilation_cache_dir", _COMPILATION_CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

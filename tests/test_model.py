@@ -171,7 +171,8 @@ def test_chunked_convolution_blocks_give_the_same_losses_and_gradients(conv_impl
         terms = model.loss_terms(frames, prediction)
         return terms["ae"] + terms["dyn"] + terms["latent_rotation"]
 
-    values, grads = zip(*[jax.value_and_grad(loss)(variables["params"], spec) for spec in specs], strict=True)
+    value_and_grad = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+    values, grads = zip(*[value_and_grad(variables["params"], spec) for spec in specs], strict=True)
     np.testing.assert_allclose(values[1], values[0], rtol=1e-5)
     # Biases right before a batch norm have a zero gradient in exact arithmetic (rounding
     # noise ~1e-11 here), so each leaf's tolerance has a floor set by the whole gradient.
