@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Trains and evaluates the model, the baselines and the ablation on each of the four
+# Trains and evaluates the model, the baselines, the ablation and the paper's leaky decoder on each of the four
 # datasets at the CPU recipe of experiments/configs/cpu.py (issue 5), then prints the
-# tables (README.md, "Results"). About 13 minutes a run at 2000 steps on 2 idle cores.
+# tables (README.md, "The four datasets"). 13-15 minutes a run at 2000 steps on 2 idle
+# cores, so the 20 runs take about 4.5 hours.
 # Re-running resumes: finished runs are only re-evaluated.
 #   experiments/cpu_tables.sh [RUNS_DIR]                               (default runs/cpu)
 #   DATASETS="uniform_prism" METHODS="model" STEPS=4000 experiments/cpu_tables.sh runs/cpu_4000
@@ -13,7 +14,7 @@ set -euo pipefail
 RUNS=${1:-runs/cpu}
 PY=${PY:-.venv/bin/python}
 DATASETS=${DATASETS:-uniform_prism uniform_cube nu_prism nu_cube}
-METHODS=${METHODS:-model lstm neural_ode no_dyn}
+METHODS=${METHODS:-model lstm neural_ode no_dyn leaky_decoder}
 JOBS=${JOBS:-1}
 STEPS_FLAG=()
 [[ -n "${STEPS:-}" ]] && STEPS_FLAG=(--config.training.num_steps="$STEPS")
