@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Trains and evaluates the model, the baselines, the ablation and the paper's leaky decoder on each of the four
-# datasets at the CPU recipe of experiments/configs/cpu.py (issue 5), then prints the
-# tables (README.md, "The four datasets"). 13-15 minutes a run at 2000 steps on 2 idle
-# cores, so the 20 runs take about 4.5 hours.
+# Trains and evaluates the model, the baselines, the ablation and the paper's leaky
+# decoder on each of the four datasets at the CPU recipe of experiments/configs/cpu.py
+# (issue 5), then prints the tables (README.md, "The four datasets"). 13-15 minutes a
+# run at 2000 steps on 2 idle cores, so the 20 runs take about 4.5 hours.
 # Re-running resumes: finished runs are only re-evaluated.
 #   experiments/cpu_tables.sh [RUNS_DIR]                               (default runs/cpu)
 #   DATASETS="uniform_prism" METHODS="model" STEPS=4000 experiments/cpu_tables.sh runs/cpu_4000
