@@ -1,12 +1,15 @@
-"""datagen: simulate and render the four rigid-body datasets of the paper, on MuJoCo.
+"""datagen: simulate and render the four rigid-body datasets of the paper, or a custom body, on MuJoCo.
 
 Entry points::
 
     python -m datagen.generate --config=datagen/configs/uniform_cube.py --out_dir=DIR
+    python -m datagen.generate --config=datagen/configs/default.py --config.preset=custom \
+        --config.body.half_extents=0.6,0.4,0.2 --config.body.inclusions='0.3,0.2,0.1,2.0,0.1' --out_dir=DIR
     python -m datagen.benchmark
 
 Modules:
   scene      bodies (shape, face colours, mass distribution), presets, and their MJCF
+  custom_body  the "custom" preset: a box and inclusion pairs from config.body, checked
   render     headless mujoco.Renderer frames of stored orientations
   simulate   initial-condition samplers, the MuJoCo and Lie-Poisson simulators
   generate   the command line: config -> validated request -> dataset directory

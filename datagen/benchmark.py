@@ -21,7 +21,7 @@ import numpy as np
 from absl import app
 from ml_collections import config_flags
 
-from datagen import render, scene, simulate
+from datagen import custom_body, render, scene, simulate
 from so3jax import data, so3
 
 _CONFIG = config_flags.DEFINE_config_file("config", "datagen/configs/default.py", "Dataset config.", lock_config=True)
@@ -145,7 +145,10 @@ def main(argv: list[str]) -> None:
     """
     del argv
     config = _CONFIG.value
-    preset = scene.get_preset(config.preset)
+    try:
+        preset = custom_body.resolve_preset(config.preset, custom_body.BodyFields.from_mapping(config.get("body")))
+    except ValueError as error:  # bad input: the message is the whole story
+        raise app.UsageError(str(error)) from None
     num_workers = render.resolve_num_workers(config.num_workers, config.num_trajectories)
     q0, pi0 = simulate.initial_conditions(config.seed, config.num_trajectories, config.angular_momentum_norm)
     print(

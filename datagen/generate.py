@@ -6,6 +6,12 @@ Example, the paper's uniform cube (1000 x 100 frames at 28x28, ~10 s on 2 cores)
     python -m datagen.generate --config=datagen/configs/tiny.py --out_dir=/tmp/tiny \
         --config.num_trajectories=8 --config.image_size=64
 
+A box of your own, the ``custom`` preset (`datagen.custom_body`: its fields, their
+meaning and their checks)::
+
+    python -m datagen.generate --config=datagen/configs/default.py --config.preset=custom \
+        --config.body.half_extents=0.6,0.4,0.2 --config.body.inclusions='0.3,0.2,0.1,2.0,0.1' --out_dir=DIR
+
 This file is the boundary where the ConfigDict is unpacked: everything below it takes
 plain arguments. All input is checked before any work starts (`plan_generation`);
 simulation runs in float64 in this process, and frames are rendered by
@@ -25,6 +31,7 @@ import shlex
 import shutil
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import ml_collections
@@ -33,7 +40,7 @@ import tqdm
 from absl import app, flags
 from ml_collections import config_flags
 
-from datagen import render, scene, simulate
+from datagen import custom_body, render, scene, simulate
 from so3jax import data
 
 
@@ -53,6 +60,7 @@ class GenerationRequest:
     num_workers: int
     allow_nonphysical_inertia: bool
     out_dir: Path
+    body: custom_body.BodyFields = custom_body.BodyFields()
     overwrite: bool = False
     command: str = ""
 
@@ -71,9 +79,14 @@ def request_from_config(
     Returns:
       The request.
     """
-    fields = {field.name for field in dataclasses.fields(GenerationRequest)} - {"out_dir", "overwrite", "command"}
+    not_top_level = {"out_dir", "body", "overwrite", "command"}
+    fields = {field.name for field in dataclasses.fields(GenerationRequest)} - not_top_level
     return GenerationRequest(
-        **{name: config[name] for name in sorted(fields)}, out_dir=Path(out_dir), overwrite=overwrite, command=command
+        **{name: config[name] for name in sorted(fields)},
+        out_dir=Path(out_dir),
+        body=custom_body.BodyFields.from_mapping(config.get("body")),
+        overwrite=overwrite,
+        command=command,
     )
 
 
@@ -110,8 +123,12 @@ def _basic_problems(request: GenerationRequest) -> list[str]:
             f"image_size must be an int in [{render.MIN_IMAGE_SIZE}, {render.MAX_IMAGE_SIZE}] "
             f"(smaller frames do not show the orientation), got {size!r}"
         )
-    if request.preset not in scene.PRESETS:
-        problems.append(f"unknown preset {request.preset!r}; known presets: {', '.join(scene.PRESETS)}")
+    if request.preset == custom_body.PRESET_NAME:
+        problems += custom_body.body_problems(request.body)
+    elif request.preset in scene.PRESETS:
+        problems += custom_body.fields_differ_from_defaults(request.body)
+    else:
+        problems.append(f"unknown preset {request.preset!r}; known presets: {', '.join(custom_body.PRESET_NAMES)}")
     if request.simulator not in simulate.SIMULATORS:
         problems.append(f"unknown simulator {request.simulator!r}; known simulators: {', '.join(simulate.SIMULATORS)}")
     out_dir = request.out_dir
@@ -154,14 +171,24 @@ def plan_generation(request: GenerationRequest) -> GenerationPlan:
 
     Raises:
       ValueError: every problem found, one a line (bad fields, unknown preset or
-        simulator, an inertia the simulator refuses, an unusable out_dir, too little
-        disk space).
+        simulator, bad custom body fields or body fields set for another preset, an
+        inertia the simulator refuses, an unusable out_dir, too little disk space).
       RuntimeError: rendering does not work on this machine.
+
+    Warns:
+      FastSpinWarning: a custom body that turns further a frame than the presets' bodies.
     """
     problems = _basic_problems(request)
     if problems:
         raise ValueError("invalid dataset request:\n  " + "\n  ".join(problems))
-    preset = scene.get_preset(request.preset)
+    preset = custom_body.resolve_preset(request.preset, request.body)
+    if request.preset == custom_body.PRESET_NAME:
+        check_mujoco_inertia(preset)
+        message = custom_body.fast_spin_message(
+            preset, angular_momentum_norm=request.angular_momentum_norm, dt=request.dt
+        )
+        if message:
+            warnings.warn(message, custom_body.FastSpinWarning, stacklevel=2)
     num_workers = render.resolve_num_workers(request.num_workers, request.num_trajectories)
     simulator = simulate.make_simulator(
         request.simulator,
@@ -178,6 +205,34 @@ def plan_generation(request: GenerationRequest) -> GenerationPlan:
     scene_xml = scene.scene_xml(preset.body, image_size=request.image_size)
     renderer_info = render.check_scene_renders(scene_xml, request.image_size)
     return GenerationPlan(request, preset, simulator, scene_xml, num_workers, renderer_info)
+
+
+def check_mujoco_inertia(preset: scene.Preset) -> None:
+    """Checks that MuJoCo computes a mass-distribution preset's ``J``, mass and centre from its geoms.
+
+    The simulators take ``J`` from different places (MuJoCo from the geoms, Lie-Poisson
+    from `datagen.scene.inertia_from_mass_distribution`); this holds them together for
+    a body no test has seen.
+
+    Args:
+      preset: a preset whose ``inertia_source`` is ``"mass distribution"``.
+
+    Raises:
+      RuntimeError: they disagree (a bug, not a user error).
+    """
+    model = simulate.MujocoSimulator(scene.scene_xml(preset.body)).model(1e-3)
+    from_geoms = simulate.mujoco_body_inertia(model)
+    scale = float(np.trace(preset.inertia))
+    if (
+        not np.allclose(from_geoms, preset.inertia, rtol=0, atol=1e-10 * scale)
+        or not np.allclose(model.body_ipos[1], 0.0, atol=1e-10)
+        or not math.isclose(model.body_mass[1], preset.body.total_mass, rel_tol=1e-10)
+    ):
+        raise RuntimeError(
+            f"MuJoCo's inertia from the geoms, {from_geoms.tolist()} (centre {model.body_ipos[1].tolist()}, mass "
+            f"{model.body_mass[1]}), differs from the mass distribution's, {preset.inertia.tolist()} "
+            f"(mass {preset.body.total_mass}): a bug in datagen.scene"
+        )
 
 
 def _render_in_process(plan: GenerationPlan, rotations: np.ndarray, images: np.ndarray, bar: tqdm.tqdm) -> None:
@@ -218,7 +273,7 @@ def dataset_metadata(plan: GenerationPlan, drift: dict[str, float]) -> dict:
       JSON-ready dict.
     """
     request, preset, body = plan.request, plan.preset, plan.preset.body
-    return {
+    metadata = {
         "format_version": data.FORMAT_VERSION,
         "preset": preset.name,
         "description": preset.description,
@@ -253,6 +308,10 @@ def dataset_metadata(plan: GenerationPlan, drift: dict[str, float]) -> dict:
         },
         "invariant_drift": drift,
     }
+    if preset.name == custom_body.PRESET_NAME:
+        # The fields as given (masses per unit matrix mass); mass_distribution has them scaled.
+        metadata["custom_body"] = custom_body.parse_body(request.body).as_dict()
+    return metadata
 
 
 def _write_dataset(plan: GenerationPlan, directory: Path, show_progress: bool) -> None:

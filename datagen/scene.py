@@ -1,5 +1,7 @@
 """The bodies of the four datasets, their inertia tensors, presets, and their MJCF scene.
 
+(The ``custom`` preset, a body from config fields, is built from these in `datagen.custom_body`.)
+
 Frames and conventions (the same as `so3jax.so3`):
 
 * The body frame has its origin at the centre of mass, which is the box's geometric
@@ -68,7 +70,8 @@ class RigidBody:
     """A box with coloured faces and a point-symmetric mass distribution.
 
     Attributes:
-      shape: ``"cube"`` or ``"prism"`` (a label; the geometry is ``half_extents``).
+      shape: ``"cube"``, ``"prism"`` or ``"box"`` (the custom preset's); a label, the
+        geometry is ``half_extents``.
       half_extents: ``(a, b, c)`` half side lengths along body x, y, z.
       matrix_mass: mass of the uniform box material.
       inclusions: dense sphere pairs; empty for a uniform body.

@@ -59,7 +59,10 @@ def main(argv):
     print(f"process {jax.process_index()} of {jax.process_count()}; devices: {jax.devices()}")
     workdir = pathlib.Path(_WORKDIR.value)
     workdir.mkdir(parents=True, exist_ok=True)
-    dataset_dir = ensure_dataset(config, show_progress=jax.process_index() == 0)
+    try:
+        dataset_dir = ensure_dataset(config, show_progress=jax.process_index() == 0)
+    except ValueError as error:  # bad generation fields, or a directory holding other data
+        raise app.UsageError(str(error)) from None
     with config.unlocked():
         config.dataset.path = str(dataset_dir)
     if jax.process_index() == 0:

@@ -1,9 +1,19 @@
-"""experiments/configs: every config loads and validates; method configs compose over a base."""
+"""experiments/configs: every config loads and validates; method configs compose over a base; custom bodies."""
 
+import pathlib
+import subprocess
+import sys
+
+import ml_collections
+import numpy as np
 import pytest
+from absl import flags
+from ml_collections import config_flags
 
-from experiments.configs import cpu, leaky_decoder, lstm, methods, neural_ode, no_dyn
-from so3jax import train
+from datagen import custom_body, generate
+from experiments import datasets
+from experiments.configs import cpu, default, leaky_decoder, lstm, methods, neural_ode, no_dyn, test
+from so3jax import data, train
 
 
 @pytest.mark.parametrize("name", [n for n in methods.BASE_CONFIGS if n != "cpu"])
@@ -34,3 +44,111 @@ def test_a_bad_base_or_dataset_is_named():
         methods.base_config("nope")
     with pytest.raises(ValueError, match="cpu.py: the dataset after ':' must be one of"):
         methods.base_config("cpu/moon")
+
+
+REPOSITORY = pathlib.Path(__file__).resolve().parents[1]
+CUSTOM = "0.3,0.2,0.1,2.0,0.1;-0.2,0.1,0.05,1.0,0.08"
+
+
+def _parse_command_line(config_file: str, *overrides: str) -> ml_collections.ConfigDict:
+    # The parser experiments/run.py and datagen/generate.py use, on a fresh set of flags.
+    argv = ["run", f"--config={REPOSITORY / config_file}", *overrides]
+    flag_values = flags.FlagValues()
+    holder = config_flags.DEFINE_config_file(
+        "config", None, "", flag_values=flag_values, lock_config=True, sys_argv=argv
+    )
+    flag_values(argv)
+    return holder.value
+
+
+def test_the_command_line_sets_a_custom_body_in_a_training_config():
+    config = _parse_command_line(
+        "experiments/configs/nu_cube.py",
+        "--config.dataset.generation.preset=custom",
+        "--config.dataset.generation.body.half_extents=0.6,0.4,0.2",
+        f"--config.dataset.generation.body.inclusions={CUSTOM}",
+        "--config.dataset.generation.body.inertia_trace=2",
+    )
+    train.validate_config(config)
+    body = config.dataset.generation.body
+    assert body.half_extents == (0.6, 0.4, 0.2) and body.inclusions == CUSTOM and body.inertia_trace == 2.0
+    request = generate.request_from_config(config.dataset.generation, out_dir="unused")
+    parsed = custom_body.parse_body(request.body)
+    assert parsed.half_extents == (0.6, 0.4, 0.2) and parsed.inertia_trace == 2.0
+    assert [pair.position for pair in parsed.inclusions] == [(0.3, 0.2, 0.1), (-0.2, 0.1, 0.05)]
+    # The tuple written as Python, or as repeated flags, parses the same.
+    for spelling in (
+        ["--config.body.half_extents=(0.6, 0.4, 0.2)"],
+        [f"--config.body.half_extents={h}" for h in (0.6, 0.4, 0.2)],
+    ):
+        datagen_config = _parse_command_line("datagen/configs/default.py", "--config.preset=custom", *spelling)
+        assert datagen_config.body.half_extents == (0.6, 0.4, 0.2)
+
+
+def test_custom_bodies_get_their_own_dataset_directories():
+    def path(**body):
+        generation = default.get_config().dataset.generation
+        generation.preset = "custom"
+        generation.body.update(body)
+        return default.dataset_path(generation)
+
+    one = path(half_extents=(0.6, 0.4, 0.2), inclusions="0.3,0.2,0.1,2.0,0.1")
+    assert one.startswith("data/custom-") and one.endswith("_mujoco_n1000_t100_s28_seed0")
+    assert one == path(half_extents=(0.6, 0.4, 0.2), inclusions="0.3, 0.2, 0.1, 2, 0.1;")  # the same body
+    others = [
+        path(half_extents=(0.6, 0.4, 0.2), inclusions=CUSTOM),
+        path(half_extents=(0.6, 0.4, 0.25), inclusions="0.3,0.2,0.1,2.0,0.1"),
+        path(half_extents=(0.6, 0.4, 0.2), inclusions="0.3,0.2,0.1,2.0,0.1", inertia_trace=2.0),
+        path(half_extents=(0.6, 0.4, 0.2), inclusions="0.3,0.2,0.1,2.5,0.1"),
+        path(half_extents=(0.6, 0.4, 0.2)),
+        path(half_extents=(0.6, 0.4, 0.2), inclusions="nonsense"),  # named, then refused by datagen
+    ]
+    assert len({one, *others}) == 1 + len(others)
+    # The presets' directories are as before: no body in their names.
+    assert (
+        default.dataset_path(default.get_config().dataset.generation) == "data/uniform_cube_mujoco_n1000_t100_s28_seed0"
+    )
+
+
+def _tiny_custom_config(tmp_path: pathlib.Path, inclusions: str) -> ml_collections.ConfigDict:
+    config = test.get_config()
+    generation = config.dataset.generation
+    generation.preset = "custom"
+    generation.num_trajectories, generation.num_frames = 2, 5
+    generation.body.half_extents = (0.6, 0.4, 0.2)
+    generation.body.inclusions = inclusions
+    config.dataset.path = str(tmp_path / "custom")
+    return config
+
+
+def test_a_training_config_generates_its_custom_dataset_and_never_reuses_another(tmp_path):
+    config = _tiny_custom_config(tmp_path, CUSTOM)
+    path = datasets.ensure_dataset(config, show_progress=False)
+    dataset = data.load_dataset(path)
+    assert dataset.images.shape == (2, 5, 28, 28, 3) and dataset.metadata["custom_body"]["inclusions_string"] == CUSTOM
+    expected = custom_body.parse_body(custom_body.BodyFields((0.6, 0.4, 0.2), CUSTOM)).preset()
+    np.testing.assert_allclose(dataset.inverse_inertia, expected.inverse_inertia, rtol=1e-15)
+    assert datasets.ensure_dataset(config, show_progress=False) == path  # the same body: reused
+    other = _tiny_custom_config(tmp_path, "0.3,0.2,0.1,2.0,0.1")
+    with pytest.raises(ValueError, match="has body inclusions '0.3,0.2,0.1,2.0,0.1;-0.2,.*body.inclusions gives"):
+        datasets.ensure_dataset(other, show_progress=False)
+
+
+def test_experiments_run_refuses_a_bad_custom_body_before_any_work(tmp_path):
+    command = [
+        *(
+            sys.executable,
+            "-m",
+            "experiments.run",
+            "--config=experiments/configs/test.py",
+            f"--workdir={tmp_path / 'w'}",
+        ),
+        "--config.dataset.generation.preset=custom",
+        "--config.dataset.generation.body.half_extents=0.6,0.4,0.2",
+        "--config.dataset.generation.body.inclusions=0.3,0.2,0.1,2.0,0.15",
+        f"--config.dataset.path={tmp_path / 'data'}",
+    ]
+    result = subprocess.run(command, cwd=REPOSITORY, capture_output=True, text=True)
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    assert "body.inclusions[0]: the spheres at +p and -p poke out of the box along z" in result.stderr
+    assert not (tmp_path / "data").exists() and not (tmp_path / "w" / "checkpoints").exists()

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -9,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen import generate, render, scene, simulate
+from datagen import custom_body, generate, render, scene, simulate
 from datagen.configs import tiny
 from so3jax import data
 
@@ -113,6 +114,15 @@ def test_the_command_line_takes_overrides_and_refuses_bad_input(tmp_path):
         ({"image_size": 8}, "image_size must be an int in \\[16, 1024\\]"),
         ({"preset": "paper_nu_cube", "simulator": "lie_poisson"}, "not positive definite"),
         ({"preset": "paper_nu_prism", "simulator": "mujoco"}, "MuJoCo's compiler refuses"),
+        (
+            {"preset": "custom", "body": custom_body.BodyFields((0.6, 0.4, 0.2), "0.3,0.2,0.15,1,0.1")},
+            "body.inclusions\\[0\\]: the spheres at \\+p and -p poke out of the box along z",
+        ),
+        (
+            {"preset": "nu_cube", "body": custom_body.BodyFields(half_extents=(0.6, 0.4, 0.2))},
+            "body.half_extents=\\(0.6, 0.4, 0.2\\) is set, but only preset 'custom' reads body",
+        ),
+        ({"preset": "cylinder"}, "unknown preset 'cylinder'; known presets: .*nu_prism, .*custom"),
     ],
 )
 def test_bad_requests_fail_before_any_work(tmp_path, overrides, problem):
@@ -164,3 +174,65 @@ def test_a_failing_worker_is_reported_and_cleaned_up(tmp_path):
     with pytest.raises(RuntimeError, match="render worker failed"):
         generate.write_planned_dataset(broken, show_progress=False)
     assert not out_dir.exists() and _leftovers(tmp_path) == []
+
+
+CUSTOM_FLAGS = ["--config.body.half_extents=0.6,0.4,0.2", "--config.body.inclusions=0.3,0.2,0.1,2.0,0.1"]
+
+
+def test_the_command_line_makes_a_custom_body_dataset(tmp_path):
+    out_dir = tmp_path / "custom"
+    command = [
+        *(sys.executable, "-m", "datagen.generate", "--config=datagen/configs/default.py", "--config.preset=custom"),
+        *CUSTOM_FLAGS,
+        *("--config.num_trajectories=2", "--config.num_frames=5", "--config.num_workers=1", f"--out_dir={out_dir}"),
+    ]
+    result = subprocess.run(command, cwd=REPOSITORY, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "FastSpinWarning: the custom body's smallest principal moment" in result.stderr  # a thin body
+    dataset = data.load_dataset(out_dir)
+    assert dataset.images.shape == (2, 5, 28, 28, 3)
+    fields = custom_body.BodyFields((0.6, 0.4, 0.2), "0.3,0.2,0.1,2.0,0.1")
+    preset = custom_body.parse_body(fields).preset()
+    metadata = dataset.metadata
+    assert metadata["preset"] == "custom" and metadata["inertia_source"] == "mass distribution"
+    assert metadata["half_extents"] == [0.6, 0.4, 0.2] and metadata["shape"] == "box"
+    assert metadata["custom_body"] == {
+        "half_extents": [0.6, 0.4, 0.2],
+        "inclusions": [{"position": [0.3, 0.2, 0.1], "excess_mass_per_matrix_mass": 2.0, "radius": 0.1}],
+        "inclusions_string": "0.3,0.2,0.1,2.0,0.1",
+        "inertia_trace": 1.0,
+        "id": custom_body.body_id(fields),
+    }
+    assert custom_body.body_id(fields) in metadata["description"]
+    np.testing.assert_allclose(metadata["inertia"], preset.inertia, rtol=1e-15)
+    assert math.isclose(np.trace(metadata["inertia"]), 1.0, rel_tol=1e-12)
+    pairs = metadata["mass_distribution"]["inclusion_pairs"]
+    assert math.isclose(pairs[0]["excess_mass"], 2.0 * metadata["mass_distribution"]["matrix_mass"], rel_tol=1e-12)
+    # The arrays are those of the custom body: MuJoCo's physics from its geoms, its frames.
+    q0, pi0 = simulate.initial_conditions(0, 2, 50.0)
+    expected = simulate.make_simulator("mujoco", preset).simulate(q0, pi0, dt=1e-3, num_frames=5)
+    np.testing.assert_array_equal(dataset.rotations, expected.rotations)
+    np.testing.assert_array_equal(dataset.angular_momentum, expected.angular_momentum)
+    with render.FrameRenderer(scene.scene_xml(preset.body), 28) as renderer:
+        np.testing.assert_array_equal(dataset.images[1, 4], renderer.render(dataset.rotations[1, 4]))
+    with render.FrameRenderer(scene.scene_xml(scene.get_preset("uniform_cube").body), 28) as renderer:
+        assert not np.array_equal(dataset.images[1, 4], renderer.render(dataset.rotations[1, 4])), "not the cube"
+
+
+def test_the_command_line_refuses_a_bad_custom_body_without_a_traceback(tmp_path):
+    out_dir = tmp_path / "custom"
+    command = [
+        *(sys.executable, "-m", "datagen.generate", "--config=datagen/configs/tiny.py", "--config.preset=custom"),
+        "--config.body.half_extents=0.6,0.4",
+        "--config.body.inclusions=0.3,0.2,0.1,2.0;0.1,0.1,0.1,1,-0.1",
+        f"--out_dir={out_dir}",
+    ]
+    result = subprocess.run(command, cwd=REPOSITORY, capture_output=True, text=True)
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert lines[-3:] == [
+        "  body.half_extents must be 3 positive finite numbers a,b,c, got (0.6, 0.4)",
+        "  body.inclusions[0] must be 5 numbers x,y,z,excess_mass,radius, got 4: '0.3,0.2,0.1,2.0'",
+        "  body.inclusions[1]: radius must be a positive finite number, got -0.1",
+    ]
+    assert not out_dir.exists() and list(tmp_path.iterdir()) == []

@@ -8,17 +8,39 @@ Paper hyper-parameters: seed 17, batch 256, seq_len 10, 1000 epochs (~249k steps
 of this 2-core CPU that is days; the paper used 8 A100s. It is the reference, not a
 CPU run: use quickstart.py here. Every other config imports this one and overrides a few
 fields; ``--config.training.num_steps=2000``-style overrides work for any field.
+
+Any config trains on a box of your own through the datagen ``custom`` preset
+(`datagen.custom_body`), e.g.::
+
+    python -m experiments.run --config=experiments/configs/cpu.py --workdir=runs/custom \
+        --config.dataset.generation.preset=custom --config.dataset.generation.body.half_extents=0.6,0.4,0.2 \
+        --config.dataset.generation.body.inclusions='0.3,0.2,0.1,2.0,0.1;-0.2,0.1,0.05,1.0,0.08'
+
+Its dataset directory carries a hash of the body fields (`dataset_path`), so two custom
+bodies never share one.
 """
 
 import ml_collections
 
+from datagen import custom_body
 from datagen.configs import default as datagen_default
 
 
 def dataset_path(generation: ml_collections.ConfigDict) -> str:
-    """Where a generated dataset lives: its defining fields in the directory name."""
+    """Where a generated dataset lives: its defining fields in the directory name.
+
+    Args:
+      generation: a datagen config (``config.dataset.generation``).
+
+    Returns:
+      ``data/PRESET_SIMULATOR_nN_tT_sSIZE_seedS``; for preset ``custom`` the preset
+      part is ``custom-ID``, ``ID`` the body's `datagen.custom_body.body_id`.
+    """
+    preset = generation.preset
+    if preset == custom_body.PRESET_NAME:
+        preset += "-" + custom_body.body_id(custom_body.BodyFields.from_mapping(generation.get("body")))
     return (
-        f"data/{generation.preset}_{generation.simulator}_n{generation.num_trajectories}"
+        f"data/{preset}_{generation.simulator}_n{generation.num_trajectories}"
         f"_t{generation.num_frames}_s{generation.image_size}_seed{generation.seed}"
     )
 
