@@ -14,7 +14,8 @@ The fields, ``config.body`` (datagen/configs/default.py; `BodyFields` here):
   matrix material it displaces, per unit matrix mass (2.0: twice the whole box's).
 * ``inertia_trace``: every mass, matrix and inclusions alike, is finally scaled so that
   ``tr J`` equals it. The default, 1.0, is the uniform cube's, so at ``|Pi0| = 50`` a
-  custom body spins about as fast as the presets' bodies.
+  compact custom body spins about as fast as the presets' bodies; a thin one faster
+  (`FastSpinWarning`, below).
 
 This is how the ``nu_cube`` and ``nu_prism`` presets are built (`datagen.scene`), and
 ``J`` is `datagen.scene.inertia_from_mass_distribution` (``inertia_source`` "mass

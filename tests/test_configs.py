@@ -123,7 +123,8 @@ def _tiny_custom_config(tmp_path: pathlib.Path, inclusions: str) -> ml_collectio
 
 def test_a_training_config_generates_its_custom_dataset_and_never_reuses_another(tmp_path):
     config = _tiny_custom_config(tmp_path, CUSTOM)
-    path = datasets.ensure_dataset(config, show_progress=False)
+    with pytest.warns(custom_body.FastSpinWarning, match="turn up to 0.462 rad"):  # a thin body
+        path = datasets.ensure_dataset(config, show_progress=False)
     dataset = data.load_dataset(path)
     assert dataset.images.shape == (2, 5, 28, 28, 3) and dataset.metadata["custom_body"]["inclusions_string"] == CUSTOM
     expected = custom_body.parse_body(custom_body.BodyFields((0.6, 0.4, 0.2), CUSTOM)).preset()

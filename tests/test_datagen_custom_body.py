@@ -207,3 +207,13 @@ def test_a_body_that_turns_faster_than_the_presets_is_flagged_with_the_trace_tha
         custom_body.PRESETS_ANGULAR_MOMENTUM_NORM,
         custom_body.PRESETS_DT,
     )
+
+
+def test_scaling_the_whole_layout_changes_neither_j_nor_the_frames_angular_size():
+    small = custom_body.parse_body(BODIES["two_pairs"])
+    double = custom_body.BodyFields("1.2,0.8,0.4", "0.6,0.4,0.2,2.0,0.2;-0.4,0.2,0.1,1.0,0.16")
+    large = custom_body.parse_body(double)
+    np.testing.assert_allclose(large.preset().inertia, small.preset().inertia, rtol=1e-12, atol=1e-15)
+    bodies = [small.rigid_body(), large.rigid_body()]
+    assert math.isclose(*(body.circumradius / scene.camera_distance(body) for body in bodies), rel_tol=1e-12)
+    assert large.id != small.id  # written differently, so a dataset of its own

@@ -50,6 +50,7 @@ def get_config() -> ml_collections.ConfigDict:
     # Sphere pairs at +p and -p: "x,y,z,excess_mass,radius", ";" between pairs, "" none.
     # excess_mass is each sphere's, beyond the matrix it displaces, per unit matrix mass.
     config.body.inclusions = ""
-    # All masses are scaled so that tr J is this; 1.0 is the uniform cube's.
+    # All masses are scaled so that tr J is this; 1.0 is the uniform cube's (a thin body
+    # then spins faster than the presets' bodies, and datagen warns with the trace to use).
     config.body.inertia_trace = 1.0
     return config
