@@ -68,6 +68,12 @@ def ensure_dataset(config: ml_collections.ConfigDict, *, show_progress: bool = T
     """
     path = resolve_dataset_path(config)
     generation = config.dataset.generation
+    if generation.preset != custom_body.PRESET_NAME:
+        # Checked before a cached dataset is reused: a forgotten preset=custom must not
+        # quietly train on a preset's body.
+        problems = custom_body.fields_differ_from_defaults(custom_body.BodyFields.from_mapping(generation.get("body")))
+        if problems:
+            raise ValueError("config.dataset.generation." + "\nconfig.dataset.generation.".join(problems))
     if (path / data.METADATA_FILE).exists():
         metadata = data.load_dataset(path).metadata
         for field in DEFINING_FIELDS:

@@ -133,6 +133,14 @@ def test_a_training_config_generates_its_custom_dataset_and_never_reuses_another
     other = _tiny_custom_config(tmp_path, "0.3,0.2,0.1,2.0,0.1")
     with pytest.raises(ValueError, match="has body inclusions '0.3,0.2,0.1,2.0,0.1;-0.2,.*body.inclusions gives"):
         datasets.ensure_dataset(other, show_progress=False)
+    # Body fields with a preset's dataset on disk: refused, not a silent reuse of the preset's body.
+    forgot_the_preset = _tiny_custom_config(tmp_path, CUSTOM)
+    forgot_the_preset.dataset.generation.preset = "uniform_prism"
+    forgot_the_preset.dataset.path = str(tmp_path / "uniform_prism")
+    (tmp_path / "uniform_prism").mkdir()
+    (tmp_path / "uniform_prism" / data.METADATA_FILE).write_text("{}")  # never read
+    with pytest.raises(ValueError, match="config.dataset.generation.body.half_extents=.* only preset 'custom'"):
+        datasets.ensure_dataset(forgot_the_preset, show_progress=False)
 
 
 def test_experiments_run_refuses_a_bad_custom_body_before_any_work(tmp_path):
