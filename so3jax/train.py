@@ -24,7 +24,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm.auto import tqdm
 
-from so3jax import data, evaluate, inertia, train_step, windows
+from so3jax import data, evaluate, inertia, model, pose_init, pose_search, splats, train_step, trajectory_fit, windows
 from so3jax.checkpoints import RunCheckpoints
 from so3jax.losses import LossWeights
 from so3jax.metrics_log import MetricsLog
@@ -122,6 +122,20 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             "config.model.unpool_with_ground_truth_indices needs config.model.predictions_train_decoder=True "
             "(one decoder call unpools reconstructions and predictions alike)"
         )
+    if config.get("pose_init") is not None and config.pose_init.enabled:
+        for field in ("search_trajectories", "grid_size", "num_neighbours", "num_splats", "search_rounds",
+                      "amortise_batch"):  # fmt: skip
+            if not int(config.pose_init[field]) > 0:
+                raise ValueError(f"config.pose_init.{field} must be positive, got {config.pose_init[field]!r}")
+        for field in ("label_trajectories", "refine_steps", "amortise_steps"):
+            if not int(config.pose_init[field]) >= 0:
+                raise ValueError(f"config.pose_init.{field} must be non-negative, got {config.pose_init[field]!r}")
+        if not config.pose_init.num_neighbours <= config.pose_init.grid_size:
+            raise ValueError("config.pose_init.num_neighbours must not exceed config.pose_init.grid_size")
+        if not (np.isfinite(config.pose_init.smoothness_weight) and config.pose_init.smoothness_weight >= 0):
+            raise ValueError(
+                f"config.pose_init.smoothness_weight must be finite and non-negative, got {config.pose_init.smoothness_weight!r}"
+            )
     fractions = (config.dataset.test_fraction, config.dataset.val_fraction)
     if not (0 <= fractions[0] < 1 and 0 <= fractions[1] < 1 and sum(fractions) < 1):
         raise ValueError(
@@ -155,6 +169,21 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         ray_decoder_octaves=int(config.model.ray_decoder_octaves),
         predictions_train_decoder=bool(config.model.predictions_train_decoder),
     )
+
+
+def pose_init_spec_from_config(config: ml_collections.ConfigDict) -> pose_init.PoseInitSpec:
+    """The `so3jax.pose_init.PoseInitSpec` of ``config.pose_init``."""
+    fields = config.pose_init
+    search = pose_search.SearchSpec(
+        grid_size=int(fields.grid_size), num_neighbours=int(fields.num_neighbours), num_splats=int(fields.num_splats),
+        rounds=int(fields.search_rounds), smoothness_weight=float(fields.smoothness_weight),
+    )  # fmt: skip
+    return pose_init.PoseInitSpec(
+        search=search, fit=trajectory_fit.FitSpec(), search_trajectories=int(fields.search_trajectories),
+        label_trajectories=int(fields.label_trajectories), refine_steps=int(fields.refine_steps),
+        amortise_steps=int(fields.amortise_steps), amortise_batch=int(fields.amortise_batch),
+        roll_augmentation=bool(fields.roll_augmentation),
+    )  # fmt: skip
 
 
 def recipe_from_config(config: ml_collections.ConfigDict, total_steps: int) -> train_step.Recipe:
@@ -233,7 +262,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     )  # fmt: skip
     spec = model_spec_from_config(config, dataset)
     recipe = recipe_from_config(config, total_steps)
-    state = _train(spec, recipe, loop, order, dataset, splits, workdir)
+    initial_variables = None
+    if config.get("pose_init") is not None and config.pose_init.enabled:
+        initial_variables = _pose_init_variables(config, spec, dataset, splits, workdir)
+    state = _train(spec, recipe, loop, order, dataset, splits, workdir, initial_variables=initial_variables)
     if jax.process_index() == 0:
         report = autoencoder_report(spec, state, dataset, splits)
         (workdir / "autoencoder_report.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -245,6 +277,28 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
                 figures["mean_image_mse"],
             )
     return state
+
+
+POSE_INIT_DIR = "pose_init"
+
+
+def _pose_init_variables(config, spec: ModelSpec, dataset, splits, workdir: pathlib.Path):
+    """The pose-first start of `so3jax.pose_init` (None when the run resumes from a checkpoint)."""
+    checkpoints = RunCheckpoints(workdir, keep=int(config.training.keep_checkpoints))
+    try:
+        if checkpoints.latest_step() is not None:
+            return None
+    finally:
+        checkpoints.close()
+    camera = splats.Camera.from_metadata(dataset.metadata)
+    init_key, pose_key = jax.random.split(jax.random.fold_in(jax.random.key(config.seed), 1))
+    variables = model.init_variables(spec, key=init_key)
+    variables, _ = pose_init.run_pose_init(
+        pose_init_spec_from_config(config), spec, variables, dataset.images[splits["train"]], camera,
+        key=pose_key, cache_dir=workdir / POSE_INIT_DIR, show_progress=jax.process_index() == 0,
+        log=logging.warning if jax.process_index() == 0 else (lambda line: None),
+    )  # fmt: skip
+    return variables
 
 
 def autoencoder_report(spec: ModelSpec, state: train_step.TrainState, dataset, splits) -> dict:
@@ -259,7 +313,15 @@ def autoencoder_report(spec: ModelSpec, state: train_step.TrainState, dataset, s
 
 
 def _train(
-    spec, recipe, loop: LoopSpec, order: windows.CurriculumOrder, dataset, splits, workdir: pathlib.Path
+    spec,
+    recipe,
+    loop: LoopSpec,
+    order: windows.CurriculumOrder,
+    dataset,
+    splits,
+    workdir: pathlib.Path,
+    *,
+    initial_variables=None,
 ) -> train_step.TrainState:
     devices = jax.devices()
     if loop.batch_size % len(devices):
@@ -293,6 +355,11 @@ def _train(
                 f"(another config, or an older so3jax); use a fresh --workdir. {str(error)[:300]}"
             ) from error
         logging.info("resumed from step %d in %s", int(_host(state.step)), workdir)
+    elif initial_variables is not None:
+        # Pose-first start: the optimiser's moments are zeros of the same shapes, so only
+        # the parameters and the batch statistics change.
+        start = jax.device_put(initial_variables, replicated)
+        state = state.replace(params=start["params"], batch_stats=start["batch_stats"])
     start_step = int(_host(state.step))
 
     step_fn = jax.jit(train_step.make_train_step(spec, optimizer, recipe), donate_argnums=(0,))

@@ -109,6 +109,25 @@ def get_config() -> ml_collections.ConfigDict:
     # Not the paper's.
     config.recipe.relative_latent_terms = False
 
+    # Pose-first training (so3jax/pose_init.py): before the paper's losses, find every
+    # frame's pose from pixels (a splat body, an SO(3) grid search with a Viterbi path per
+    # trajectory, a rigid-body trajectory fit), fit J to the poses, regress the encoder onto
+    # them and train the decoder from them; then fine-tune with the paper's losses. Off in
+    # the paper's recipe; experiments/configs/pose.py turns it on.
+    config.pose_init = ml_collections.ConfigDict()
+    config.pose_init.enabled = False
+    config.pose_init.search_trajectories = 10  # training trajectories of the EM
+    config.pose_init.label_trajectories = 0  # trajectories labelled for the encoder (0: all)
+    config.pose_init.grid_size = 4608  # super-Fibonacci SO(3) grid (0.13 rad to the nearest point)
+    config.pose_init.num_neighbours = 32  # transitions a grid point allows in the Viterbi path
+    config.pose_init.num_splats = 128
+    config.pose_init.search_rounds = 14
+    config.pose_init.smoothness_weight = 20.0  # x squared transition angle, against 1e3 x MSE
+    config.pose_init.refine_steps = 600  # photometric refinement of trajectories, J and splats
+    config.pose_init.amortise_steps = 3000
+    config.pose_init.amortise_batch = 64
+    config.pose_init.roll_augmentation = True  # camera-roll augmentation while amortising
+
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3
     config.optimizer.learning_rate_dynamics = 1e-3  # the paper's learning_rate_dyn

@@ -1,0 +1,37 @@
+"""Pose-first training (so3jax/pose_init.py) on any dataset: the method that finds the pose.
+
+    python -m experiments.run --config=experiments/configs/pose.py:uniform_prism --workdir=runs/pose/uniform_prism
+    python -m experiments.evaluate --workdir=runs/pose/uniform_prism
+
+The argument after ':' is a datagen preset (uniform_prism, uniform_cube, nu_prism,
+nu_cube, or custom with ``--config.dataset.generation.body.*``); the dataset is the
+paper-size 1000 x 100-frame one of that preset. Before the paper's five losses, the run
+finds every training frame's pose from pixels (a splat body by hard EM over an SO(3) grid
+with a Viterbi path per trajectory, then rigid-body trajectories and one J fitted through
+the poses and refined against the pixels), regresses the paper's encoder onto the poses
+and trains the paper's decoder from them, and starts J from the fit; then it fine-tunes
+the whole model with the paper's losses. Time is measured in frames (so3jax.model), so
+J's scale, which images cannot fix, is set to unit trace. Figures and times on 2 CPU
+cores: README.md, "Results".
+"""
+
+from experiments.configs import default
+
+
+def get_config(preset: str = "uniform_prism"):
+    """Returns the pose-first config on the datagen preset ``preset``."""
+    config = default.get_config()
+    config.dataset.generation.preset = preset
+    config.model.time_unit = "frames"
+    config.pose_init.enabled = True
+    config.optimizer.learning_rate_networks = 3e-4
+    config.optimizer.learning_rate_dynamics = 3e-4
+    config.optimizer.lr_warmup_steps = 100
+    config.training.batch_size = 32
+    config.training.seq_len = 10
+    config.training.num_steps = 1000
+    config.training.log_every = 50
+    config.training.eval_every = 250
+    config.training.checkpoint_every = 250
+    config.training.val_windows = 256
+    return config

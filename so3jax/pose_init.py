@@ -1,0 +1,309 @@
+"""Pose-first training: find the poses from pixels, then start the paper's model from them.
+
+The model at test time is the paper's (encoder -> Gram-Schmidt -> Lie-Poisson rollout with
+a learned ``J`` -> decoder that sees only the predicted rotation). What this module
+changes is how it is started, in stages that each use pixels only (no ground-truth
+rotation, momentum or inertia is read):
+
+1. **search** (`so3jax.pose_search.discover_poses`): a splat body and a grid pose for
+   every frame of a few training trajectories, by hard EM with a Viterbi path per
+   trajectory;
+2. **fit** (`so3jax.trajectory_fit.fit_trajectories`): rigid-body rollouts and one ``J``
+   through those poses, then **refine** (`so3jax.pose_search.refine_trajectories`): the
+   rollouts' parameters, ``J`` and the body together against the pixels;
+3. **label**: the other training trajectories' poses from the refined body (E-step and
+   a trajectory fit with ``J`` held);
+4. **amortise**: the paper's encoder regressed onto the fitted rotations (with the
+   camera-roll augmentation of `so3jax.augment`), and the decoder trained to draw each
+   frame from its fitted rotation.
+
+The result is a set of model variables (encoder, decoder, ``J``) in the splat body's
+frame; `so3jax.train` then fine-tunes them with the paper's five losses. Every stage's
+result is written to ``cache_dir`` when it finishes (atomically), and a rerun starts
+after the last finished stage.
+"""
+
+import dataclasses
+import io
+import json
+import os
+import pathlib
+import tempfile
+import time
+from collections.abc import Callable
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm.auto import tqdm
+
+from so3jax import augment, inertia, model, pose_search, splats, trajectory_fit
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseInitSpec:
+    """Sizes of the stages (module docstring).
+
+    Attributes:
+      search: the EM's settings.
+      fit: the trajectory fit's settings.
+      search_trajectories: training trajectories the EM and the refinement use.
+      label_trajectories: training trajectories labelled for the encoder (0: all).
+      refine_steps: Adam steps of the photometric refinement.
+      refine_batch: frames a refinement step.
+      refine_learning_rate: Adam's step size on the rollouts' parameters and ``J``.
+      refine_body_learning_rate: Adam's step size on the splats.
+      amortise_steps: steps of encoder regression and decoder training.
+      amortise_batch: frames a step.
+      amortise_learning_rate: Adam's step size.
+      roll_augmentation: roll each amortisation frame (and its target) by a random angle.
+    """
+
+    search: pose_search.SearchSpec = pose_search.SearchSpec()
+    fit: trajectory_fit.FitSpec = trajectory_fit.FitSpec()
+    search_trajectories: int = 10
+    label_trajectories: int = 0
+    refine_steps: int = 600
+    refine_batch: int = 96
+    refine_learning_rate: float = 3e-3
+    refine_body_learning_rate: float = 3e-3
+    amortise_steps: int = 3000
+    amortise_batch: int = 64
+    amortise_learning_rate: float = 1e-3
+    roll_augmentation: bool = True
+
+
+def _atomic_bytes(path: pathlib.Path, payload: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(descriptor, "wb") as stream:
+        stream.write(payload)
+    os.replace(temporary, path)
+
+
+def _save_arrays(path: pathlib.Path, **arrays) -> None:
+    buffer = io.BytesIO()
+    np.savez(buffer, **{name: np.asarray(value) for name, value in arrays.items()})
+    _atomic_bytes(path, buffer.getvalue())
+
+
+def _load_arrays(path: pathlib.Path) -> dict[str, np.ndarray] | None:
+    if not path.is_file():
+        return None
+    with np.load(path) as stored:
+        return {name: stored[name] for name in stored.files}
+
+
+def _body_arrays(body: splats.SplatBody, prefix: str = "body_") -> dict:
+    return {prefix + name: np.asarray(value) for name, value in body._asdict().items()}
+
+
+def _body_from(arrays: dict, prefix: str = "body_") -> splats.SplatBody:
+    return splats.SplatBody(*(jnp.asarray(arrays[prefix + name]) for name in splats.SplatBody._fields))
+
+
+def physical_inertia(matrix: np.ndarray, *, floor: float = 0.02) -> np.ndarray:
+    """The nearest unit-trace ``J`` (same axes) whose moments are physical and not degenerate.
+
+    Each moment is raised to at least ``floor`` times the trace, and the largest is
+    lowered to the sum of the other two (the triangle inequality every mass distribution
+    meets), then the trace is renormalised. A fit from few or short trajectories can
+    leave a nearly singular ``J``, whose inverse would make the first rollout blow up.
+
+    Args:
+      matrix: ``(3, 3)`` symmetric.
+      floor: smallest moment as a fraction of the trace.
+
+    Returns:
+      ``(3, 3)`` float64 with unit trace.
+    """
+    eigenvalues, axes = np.linalg.eigh(0.5 * (matrix + matrix.T))
+    eigenvalues = np.maximum(eigenvalues / eigenvalues.sum(), floor)
+    eigenvalues[2] = min(eigenvalues[2], eigenvalues[0] + eigenvalues[1])
+    eigenvalues /= eigenvalues.sum()
+    return (axes * eigenvalues) @ axes.T
+
+
+def amortise(
+    spec: PoseInitSpec,
+    model_spec: model.ModelSpec,
+    variables: model.Variables,
+    frames: np.ndarray,
+    targets: np.ndarray,
+    *,
+    key: jax.Array,
+    show_progress: bool = True,
+) -> tuple[model.Variables, dict]:
+    """Trains the encoder to regress ``targets`` and the decoder to draw ``frames`` from them.
+
+    ``loss = mean |R_enc(I) - R*|_F^2 + mean (D(R*) - I)^2``, each frame (and its target)
+    rolled by a random angle when ``spec.roll_augmentation`` (`so3jax.augment`).
+
+    Args:
+      spec: sizes.
+      model_spec: the model's spec.
+      variables: initial model variables (`so3jax.model.init_variables`).
+      frames: ``(n, H, W, 3)`` uint8 frames.
+      targets: ``(n, 3, 3)`` their rotations.
+      key: PRNG key of the batches and the roll angles.
+      show_progress: progress bar.
+
+    Returns:
+      ``(variables, {"rotation_loss", "reconstruction_mse"})`` with the last 100 steps'
+      mean losses.
+    """
+    networks = {"encoder": variables["params"]["encoder"], "decoder": variables["params"]["decoder"]}
+    optimizer = optax.adam(spec.amortise_learning_rate)
+    frames = jnp.asarray(frames)
+    targets = jnp.asarray(targets, jnp.float32)
+
+    def loss_fn(params, batch_stats, images, rotations):
+        full = {"params": {**variables["params"], **params}, "batch_stats": batch_stats}
+        encoded, encoder_stats = model.encode(model_spec, full, images, train=True)
+        decoded, decoder_stats = model.decode(model_spec, full, rotations, train=True)
+        rotation_loss = jnp.mean(jnp.sum((encoded - rotations) ** 2, axis=(-2, -1)))
+        reconstruction = jnp.mean((decoded - images) ** 2)
+        stats = {"encoder": encoder_stats, "decoder": decoder_stats}
+        return rotation_loss + reconstruction, (stats, rotation_loss, reconstruction)
+
+    @jax.jit
+    def step(params, batch_stats, opt_state, step_key):
+        index_key, angle_key = jax.random.split(step_key)
+        index = jax.random.randint(index_key, (spec.amortise_batch,), 0, frames.shape[0])
+        images, rotations = frames[index].astype(jnp.float32) / 255.0, targets[index]
+        if spec.roll_augmentation:
+            angles = jax.random.uniform(angle_key, (spec.amortise_batch,), minval=-jnp.pi, maxval=jnp.pi)
+            images, rotations = augment.roll_images(images, angles), augment.roll_rotations(rotations, angles)
+        (_, (stats, rotation_loss, reconstruction)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            params, batch_stats, images, rotations
+        )
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), stats, opt_state, rotation_loss, reconstruction
+
+    params, batch_stats, opt_state = networks, variables["batch_stats"], optimizer.init(networks)
+    history = []
+    progress = tqdm(range(spec.amortise_steps), desc="amortise", unit="step", disable=not show_progress)
+    for index in progress:
+        params, batch_stats, opt_state, rotation_loss, reconstruction = step(
+            params, batch_stats, opt_state, jax.random.fold_in(key, index)
+        )
+        if index % 50 == 0 or index >= spec.amortise_steps - 100:
+            history.append((index, float(rotation_loss), float(reconstruction)))
+            progress.set_postfix(rotation=f"{history[-1][1]:.4f}", mse=f"{history[-1][2]:.4f}")
+    tail = [h for h in history if h[0] >= spec.amortise_steps - 100] or history[-1:]
+    figures = {
+        "rotation_loss": float(np.mean([h[1] for h in tail])),
+        "reconstruction_mse": float(np.mean([h[2] for h in tail])),
+    }
+    return {"params": {**variables["params"], **params}, "batch_stats": batch_stats}, figures
+
+
+def run_pose_init(
+    spec: PoseInitSpec,
+    model_spec: model.ModelSpec,
+    variables: model.Variables,
+    train_images: np.ndarray,
+    camera: splats.Camera,
+    *,
+    key: jax.Array,
+    cache_dir: pathlib.Path,
+    show_progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> tuple[model.Variables, dict]:
+    """Stages 1-4 of the module docstring, each cached in ``cache_dir``.
+
+    Args:
+      spec: sizes of the stages.
+      model_spec: the model's spec (time in frames or seconds: ``J`` is scale-free).
+      variables: freshly initialised model variables.
+      train_images: ``(N, T, H, W, 3)`` uint8 frames of the training split.
+      camera: the datasets' camera.
+      key: PRNG key; split into one key a stage.
+      cache_dir: where each stage's result is kept.
+      show_progress: progress bars.
+      log: called with one line per finished stage.
+
+    Returns:
+      ``(variables, report)``: the model variables to fine-tune (``params["inertia"]``
+      holds the fitted ``J``), and a JSON-ready summary of every stage.
+    """
+    cache_dir = pathlib.Path(cache_dir)
+    search_key, refine_key, amortise_key = jax.random.split(key, 3)
+    num_train, num_frames = train_images.shape[:2]
+    searched = min(spec.search_trajectories, num_train)
+    report_path = cache_dir / "report.json"
+    report = json.loads(report_path.read_text()) if report_path.is_file() else {}
+
+    def finish(stage: str, seconds: float, **figures):
+        report[stage] = {"seconds": round(seconds, 1), **figures}
+        _atomic_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
+        log(f"pose init: {stage} done in {seconds:.0f} s " + json.dumps(figures))
+
+    frames = np.asarray(train_images[:searched], np.float32) / 255.0
+    stage = _load_arrays(cache_dir / "search.npz")
+    if stage is None:
+        tick = time.perf_counter()
+        found = pose_search.discover_poses(frames, camera, spec.search, key=search_key, show_progress=show_progress)
+        stage = {"rotations": found.rotations, "fit_mse": found.fit_mse, **_body_arrays(found.body)}
+        _save_arrays(cache_dir / "search.npz", **stage)
+        finish("search", time.perf_counter() - tick, trajectories=searched, fit_mse=float(found.fit_mse[-1]))
+
+    refined = _load_arrays(cache_dir / "refine.npz")
+    if refined is None:
+        tick = time.perf_counter()
+        fit = trajectory_fit.fit_trajectories(stage["rotations"], spec.fit, show_progress=show_progress)
+        result = pose_search.refine_trajectories(
+            _body_from(stage), fit.params, stage["rotations"][:, 0], frames, camera,
+            steps=spec.refine_steps, batch=spec.refine_batch, learning_rate=spec.refine_learning_rate,
+            body_learning_rate=spec.refine_body_learning_rate, key=refine_key, show_progress=show_progress,
+        )  # fmt: skip
+        refined = {
+            "rotations": result.rotations, "inertia": result.inertia, "fit_mse": result.fit_mse,
+            **_body_arrays(result.body),
+        }  # fmt: skip
+        _save_arrays(cache_dir / "refine.npz", **refined)
+        finish(
+            "refine", time.perf_counter() - tick, pose_fit_median_rad=float(np.median(fit.residual_rad)),
+            fit_mse=float(result.fit_mse), normalised_moments=np.linalg.eigvalsh(result.inertia).tolist(),
+        )  # fmt: skip
+    body, fitted_inertia = _body_from(refined), physical_inertia(refined["inertia"])
+
+    labelled = _load_arrays(cache_dir / "label.npz")
+    if labelled is None:
+        tick = time.perf_counter()
+        count = num_train if spec.label_trajectories <= 0 else min(spec.label_trajectories, num_train)
+        rotations = [refined["rotations"]]
+        if count > searched:
+            search = pose_search.PoseSearch(spec.search, camera, train_images.shape[2])
+            grid_rotations = []
+            chunk = 32
+            for begin in tqdm(range(searched, count, chunk), desc="label", unit="chunk", disable=not show_progress):
+                block = jnp.asarray(train_images[begin : min(begin + chunk, count)], jnp.float32) / 255.0
+                grid_rotations.append(search.grid.rotations[np.asarray(search.assign(body, block))])
+            observed = np.concatenate(grid_rotations).astype(np.float32)
+            held = dataclasses.replace(spec.fit, fit_inertia=False)
+            start = trajectory_fit.initial_params(observed, fitted_inertia)
+            rotations.append(trajectory_fit.fit_trajectories(observed, held, params=start).rotations)
+        labelled = {"rotations": np.concatenate(rotations).astype(np.float32), "count": np.asarray(count)}
+        _save_arrays(cache_dir / "label.npz", **labelled)
+        finish("label", time.perf_counter() - tick, trajectories=int(count))
+    count = int(labelled["count"])
+
+    amortised_path = cache_dir / "amortised.msgpack"
+    if amortised_path.is_file():
+        variables = flax.serialization.from_bytes(variables, amortised_path.read_bytes())
+    else:
+        tick = time.perf_counter()
+        frames_flat = np.asarray(train_images[:count]).reshape(-1, *train_images.shape[2:])
+        targets = labelled["rotations"].reshape(-1, 3, 3)
+        variables, figures = amortise(
+            spec, model_spec, variables, frames_flat, targets, key=amortise_key, show_progress=show_progress
+        )
+        scale = 1.0 / float(np.trace(fitted_inertia))
+        variables["params"]["inertia"] = inertia.params_from_spd(jnp.asarray(scale * fitted_inertia, jnp.float32))
+        variables = jax.tree.map(np.asarray, variables)
+        _atomic_bytes(amortised_path, flax.serialization.to_bytes(variables))
+        finish("amortise", time.perf_counter() - tick, frames=int(len(frames_flat)), **figures)
+    return variables, report
