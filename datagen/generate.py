@@ -18,11 +18,13 @@ seed, so the arrays are byte-identical whatever the number of workers.
 
 import dataclasses
 import datetime
+import glob
 import json
 import math
 import os
 import shlex
 import shutil
+import socket
 import sys
 import time
 from pathlib import Path
@@ -34,7 +36,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from datagen import render, scene, simulate
-from so3jax import data
+from so3jax import command_line, data, networks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,8 +123,13 @@ def _basic_problems(request: GenerationRequest) -> list[str]:
         elif (out_dir / data.METADATA_FILE).exists():
             if not request.overwrite:
                 problems.append(f"out_dir {out_dir} already holds a dataset; pass --overwrite to replace it")
-        elif any(out_dir.iterdir()):
-            problems.append(f"out_dir {out_dir} exists, is not empty and is not a dataset; refusing to touch it")
+        elif entries := sorted(path.name for path in out_dir.iterdir()):
+            shown = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
+            problems.append(
+                f"out_dir {out_dir} exists and is not empty ({shown}) but has no {data.METADATA_FILE}, so it is not "
+                "a dataset; refusing to touch it: remove it, or choose another out_dir "
+                "(config.dataset.path for experiments.run)"
+            )
     elif not out_dir.parent.is_dir():
         problems.append(f"the parent of out_dir, {out_dir.parent}, is not a directory")
     return problems
@@ -293,12 +300,63 @@ def _write_dataset(plan: GenerationPlan, directory: Path, show_progress: bool) -
     (directory / data.METADATA_FILE).write_text(json.dumps(metadata, indent=2) + "\n")
 
 
-def write_planned_dataset(plan: GenerationPlan, *, show_progress: bool = True) -> Path:
+def _pid_is_running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, someone else's
+        return True
+    return True
+
+
+def _scratch_name(out_dir: Path, kind: str, pid: int) -> str:
+    # Hidden sibling directories: .NAME.partial-HOST-PID (being written), .NAME.replaced-HOST-PID.
+    return f".{out_dir.name}.{kind}-{socket.gethostname()}-{pid}"
+
+
+def remove_stale_scratch(out_dir: Path, *, notify=print) -> list[Path]:
+    """Removes the hidden partial (and replaced) directories of dead generators of ``out_dir``.
+
+    Only directories named for ``out_dir`` by this module, on this host, whose PID is not
+    running are removed; a live generator's, another host's and anything else are left.
+
+    Args:
+      out_dir: the dataset directory about to be written.
+      notify: receives one line for each directory removed.
+
+    Returns:
+      The directories removed.
+    """
+    removed = []
+    if not out_dir.parent.is_dir():
+        return removed
+    for kind in ("partial", "replaced"):
+        prefix = _scratch_name(out_dir, kind, 0)[: -len("0")]
+        for path in out_dir.parent.glob(f"{glob.escape(prefix)}*"):
+            pid_text = path.name[len(prefix) :]
+            if not pid_text.isdigit() or not path.is_dir() or _pid_is_running(int(pid_text)):
+                continue
+            size = sum(entry.stat().st_size for entry in path.rglob("*") if entry.is_file())
+            shutil.rmtree(path, ignore_errors=True)
+            notify(
+                f"removed {path} ({size / 1e6:.1f} MB), left by a generator of {out_dir.name} (PID {pid_text}) "
+                "that is no longer running"
+            )
+            removed.append(path)
+    return removed
+
+
+def write_planned_dataset(plan: GenerationPlan, *, show_progress: bool = True, notify=print) -> Path:
     """Simulates, renders and atomically writes the dataset of a validated plan.
+
+    The stale hidden directories of earlier, killed generators of the same ``out_dir``
+    are removed first (`remove_stale_scratch`).
 
     Args:
       plan: from `plan_generation`.
       show_progress: draw a progress bar on stderr.
+      notify: receives the lines about stale directories removed.
 
     Returns:
       The dataset directory, complete.
@@ -307,8 +365,9 @@ def write_planned_dataset(plan: GenerationPlan, *, show_progress: bool = True) -
       RuntimeError: a render worker failed; no partial dataset is left behind.
     """
     out_dir = plan.request.out_dir
-    partial = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
-    replaced = out_dir.parent / f".{out_dir.name}.replaced-{os.getpid()}"
+    remove_stale_scratch(out_dir, notify=notify)
+    partial = out_dir.parent / _scratch_name(out_dir, "partial", os.getpid())
+    replaced = out_dir.parent / _scratch_name(out_dir, "replaced", os.getpid())
     partial.mkdir()
     try:
         _write_dataset(plan, partial, show_progress)
@@ -367,13 +426,21 @@ def main(argv: list[str], command_flags: dict) -> None:
         overwrite=command_flags["overwrite"].value,
         command=command,
     )
+    size = request.image_size
+    unfit = {kind: networks.image_size_problem(size, kind) for kind in networks.DECODER_KINDS} if _is_int(size) else {}
+    if any(unfit.values()):
+        fits = [kind for kind, problem in unfit.items() if problem is None]
+        print(
+            f"note: only the {' and '.join(fits)} decoder(s) train on {size}x{size} frames "
+            f"(config.model.decoder_kind): {'; '.join(problem for problem in unfit.values() if problem)}"
+        )
     try:
         out_dir = generate_dataset(request)
-    except ValueError as error:  # bad input: the message is the whole story
-        sys.exit(f"error: {error}")
+    except command_line.USER_ERRORS as error:  # bad input, a full disk: the message is the whole story
+        command_line.exit_with(error)
     print(f"wrote {out_dir} ({request.num_trajectories} x {request.num_frames} frames)")
 
 
 if __name__ == "__main__":
     _COMMAND_FLAGS = _define_flags()
-    app.run(lambda argv: main(argv, _COMMAND_FLAGS))
+    app.run(lambda argv: main(argv, _COMMAND_FLAGS), flags_parser=command_line.parse_flags)

@@ -18,7 +18,7 @@ if not os.environ.get("SO3JAX_NO_YNN") and "ynn_fusion_type" not in os.environ.g
 from absl import app, flags, logging  # noqa: E402
 
 from experiments.configs import default  # noqa: E402
-from so3jax import report  # noqa: E402
+from so3jax import command_line, report  # noqa: E402
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A run directory written by experiments.run.", required=True)
 _CHECKPOINT = flags.DEFINE_enum("checkpoint", "latest", ["latest", "best"], "Which checkpoint to evaluate.")
@@ -27,10 +27,13 @@ _CHECKPOINT = flags.DEFINE_enum("checkpoint", "latest", ["latest", "best"], "Whi
 def main(argv):
     del argv
     logging.set_verbosity(logging.WARNING)
+    command_line.quiet_orbax()
     try:
-        result = report.evaluate_workdir(_WORKDIR.value, checkpoint=_CHECKPOINT.value, defaults=default.get_config())
-    except (FileNotFoundError, ValueError) as error:
-        raise app.UsageError(str(error)) from None
+        result = report.evaluate_workdir(
+            _WORKDIR.value, checkpoint=_CHECKPOINT.value, defaults=default.get_config(), notify=print
+        )
+    except command_line.USER_ERRORS as error:
+        command_line.exit_with(error)
     method = result["method"]
     print(
         f"{method['label']} at step {result['checkpoint']['step']} ({result['checkpoint']['which']}); "
@@ -51,4 +54,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    app.run(main, flags_parser=command_line.parse_flags)

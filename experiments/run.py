@@ -15,6 +15,7 @@ and either the cluster's environment (SLURM, Cloud TPU, ...) or
 batch is split over every device of every host.
 """
 
+import contextlib
 import json
 import os
 import pathlib
@@ -28,25 +29,32 @@ if not os.environ.get("SO3JAX_NO_YNN") and "ynn_fusion_type" not in os.environ.g
 import jax  # noqa: E402
 from absl import app, flags, logging  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
 
 from experiments.datasets import ensure_dataset  # noqa: E402
-from so3jax import train  # noqa: E402
+from so3jax import command_line, train  # noqa: E402
+from so3jax.workdir_lock import hold_workdir  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config file.", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints and metrics.", required=True)
+
+
+def _say(message: str) -> None:
+    tqdm.write(message)  # above the progress bar, not through it
 
 
 def main(argv):
     del argv
     # Orbax narrates every save at INFO; keep the terminal for the progress bar.
     logging.set_verbosity(logging.WARNING)
+    command_line.quiet_orbax()
     config = _CONFIG.value
     if config is None:
         raise app.UsageError("--config is required")
     try:
         train.validate_config(config)
     except ValueError as error:  # bad input: the message is the whole story
-        raise app.UsageError(str(error)) from None
+        command_line.exit_with(error)
     if config.distributed.enabled:
         kwargs = {}
         if config.distributed.coordinator_address:
@@ -58,15 +66,20 @@ def main(argv):
         jax.distributed.initialize(**kwargs)
     print(f"process {jax.process_index()} of {jax.process_count()}; devices: {jax.devices()}")
     workdir = pathlib.Path(_WORKDIR.value)
-    workdir.mkdir(parents=True, exist_ok=True)
-    dataset_dir = ensure_dataset(config, show_progress=jax.process_index() == 0)
-    with config.unlocked():
-        config.dataset.path = str(dataset_dir)
-    if jax.process_index() == 0:
-        (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
-    train.train_and_evaluate(config, workdir)
+    is_chief = jax.process_index() == 0
+    try:
+        # Held before anything is written: a second run on this workdir stops here.
+        with hold_workdir(workdir, notify=_say) if is_chief else contextlib.nullcontext():
+            dataset_dir = ensure_dataset(config, show_progress=is_chief)
+            with config.unlocked():
+                config.dataset.path = str(dataset_dir)
+            if is_chief:
+                (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
+            train.train_and_evaluate(config, workdir, notify=_say)
+    except command_line.USER_ERRORS as error:
+        command_line.exit_with(error)
     report_path = workdir / "autoencoder_report.json"
-    if jax.process_index() == 0 and report_path.exists():
+    if is_chief and report_path.exists():
         for split, figures in json.loads(report_path.read_text()).items():
             print(
                 f"{split}: reconstruction MSE {figures['reconstruction_mse']:.5f} +- {figures['reconstruction_mse_std']:.5f} "
@@ -78,4 +91,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    app.run(main, flags_parser=command_line.parse_flags)

@@ -55,8 +55,42 @@ MomentumArray = Float[np.ndarray, "trajectory time 3"]
 _ORTHONORMALITY_TOLERANCE = 1e-6
 
 
+# Generation fields that define a dataset's content; num_workers, for one, does not.
+DEFINING_FIELDS = (
+    "preset",
+    "simulator",
+    "num_trajectories",
+    "num_frames",
+    "dt",
+    "angular_momentum_norm",
+    "seed",
+    "image_size",
+)
+
+
 class DatasetError(ValueError):
     """A dataset directory that is incomplete, corrupt or inconsistent."""
+
+
+def check_generation(path: str | Path, metadata: Mapping, generation: Mapping, *, source: str) -> None:
+    """Refuses a dataset whose metadata contradicts the generation fields a config asks for.
+
+    Args:
+      path: the dataset directory, for the message.
+      metadata: its ``metadata.json``.
+      generation: ``config.dataset.generation`` (or its dict).
+      source: where the config comes from, for the message (``"the config"``, a config.json path).
+
+    Raises:
+      DatasetError: naming the first field that differs, both values and what to do.
+    """
+    for field in DEFINING_FIELDS:
+        stored, wanted = metadata.get(field), generation.get(field)
+        if stored is not None and wanted is not None and stored != wanted:
+            raise DatasetError(
+                f"dataset {path} has {field}={stored!r} but config.dataset.generation.{field}={wanted!r} in {source}; "
+                "it is not the data this config describes: point config.dataset.path elsewhere or remove the directory"
+            )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -46,6 +46,27 @@ DecoderKind = Literal["mirror", "upsample", "ray"]
 DECODER_KINDS = get_args(DecoderKind)
 
 
+def image_size_problem(image_size: int, decoder_kind: str) -> str | None:
+    """Why a decoder cannot make frames of this side, or None when it can.
+
+    The mirror decoder unpools through the encoder's two 2x2 poolings exactly, so it needs
+    a multiple of 4 from 20 (28 is the paper's); the upsample decoder starts at a quarter
+    of the side, so it needs a multiple of 4; the ray decoder takes any side.
+
+    Args:
+      image_size: height (= width) of the frames.
+      decoder_kind: one of `DECODER_KINDS`.
+
+    Returns:
+      A phrase for a message, or None.
+    """
+    if decoder_kind == "mirror" and (image_size < 20 or image_size % 4):
+        return f"the mirror decoder (the paper's) needs a multiple of 4 from 20 (20, 24, 28, 32, ...), not {image_size}"
+    if decoder_kind == "upsample" and image_size % 4:
+        return f"the upsample decoder needs a multiple of 4, not {image_size}"
+    return None
+
+
 def encoder_feature_size(image_size: int) -> int:
     """Side of the encoder's last feature map: two (conv, conv, pool) blocks of VALID convs.
 
@@ -58,7 +79,7 @@ def encoder_feature_size(image_size: int) -> int:
     Raises:
       ValueError: the size does not survive the encoder or the mirror decoder exactly.
     """
-    if image_size < 20 or image_size % 4 != 0:
+    if image_size_problem(image_size, "mirror") is not None:
         raise ValueError(f"image_size must be a multiple of 4 and at least 20, got {image_size}")
     return ((image_size - 4) // 2 - 4) // 2
 

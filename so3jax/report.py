@@ -16,6 +16,7 @@ into the true body frame with the alignment's ``B``.
 """
 
 import json
+import logging
 import os
 import pathlib
 import tempfile
@@ -26,7 +27,7 @@ import ml_collections
 import numpy as np
 
 from so3jax import alignment, baselines, data, evaluate, figures, model, train, train_step, windows
-from so3jax.checkpoints import RunCheckpoints
+from so3jax.checkpoints import CheckpointError, RunCheckpoints
 from so3jax.metrics_log import read_metrics
 
 EVAL_FILE = "eval.json"
@@ -65,20 +66,42 @@ def load_config(workdir: pathlib.Path, defaults: ml_collections.ConfigDict | Non
     return config
 
 
-def restore_variables(spec: model.ModelSpec, config, workdir: pathlib.Path, checkpoint: str):
-    """``({"params", "batch_stats"}, step)`` of the ``"latest"`` or ``"best"`` checkpoint."""
+def restore_variables(spec: model.ModelSpec, config, workdir: pathlib.Path, checkpoint: str, *, notify=logging.warning):
+    """The variables of the newest intact ``"latest"`` checkpoint, or of the ``"best"`` one.
+
+    Args:
+      spec: the model of the run.
+      config: its config (the optimiser's shape of the state).
+      workdir: the run directory.
+      checkpoint: ``"latest"`` or ``"best"``.
+      notify: receives a line for each damaged checkpoint skipped.
+
+    Returns:
+      ``({"params", "batch_stats"}, step)``.
+
+    Raises:
+      ValueError: no checkpoint restores; the message lists each with its reason and
+        names the other kind (``--checkpoint=best`` or ``latest``) where it exists.
+    """
     if checkpoint not in ("latest", "best"):
         raise ValueError(f"checkpoint must be 'latest' or 'best', got {checkpoint!r}")
     optimizer = train_step.make_optimizer(train.recipe_from_config(config, 1))
     target = jax.eval_shape(lambda: train_step.init_train_state(spec, optimizer, key=jax.random.key(0)))
-    checkpoints = RunCheckpoints(workdir, keep=int(config.training.keep_checkpoints))
+    checkpoints = RunCheckpoints(workdir, keep=int(config.training.keep_checkpoints), notify=notify)
     try:
         state = checkpoints.restore(target, best=checkpoint == "best")
-    except (ValueError, KeyError, TypeError) as error:
+    except CheckpointError as error:
+        other = "latest" if checkpoint == "best" else "best"
+        other_steps = checkpoints.steps(best=other == "best")
+        hint = (
+            f"--checkpoint={other} (step {other_steps[0]}) may still restore"
+            if other_steps
+            else f"there is no {other} checkpoint to fall back on"
+        )
         raise ValueError(
-            f"the {checkpoint} checkpoint in {workdir / 'checkpoints'} does not match the model of its config.json "
-            f"(written by an older so3jax?): {str(error)[:300]}"
-        ) from error
+            f"the {checkpoint} checkpoints of {workdir} do not restore into the model of its config.json "
+            f"(damaged files, or written by an older so3jax): {error}; {hint}"
+        ) from None
     finally:
         checkpoints.close()
     return {"params": state.params, "batch_stats": state.batch_stats}, int(state.step)
@@ -294,6 +317,7 @@ def evaluate_workdir(
     defaults: ml_collections.ConfigDict | None = None,
     show_progress: bool = True,
     chunk: int = 32,
+    notify=logging.warning,
 ) -> dict:
     """Evaluates a trained run and writes ``eval.json`` and ``figures/`` into its workdir.
 
@@ -303,13 +327,24 @@ def evaluate_workdir(
       defaults: fills fields an older config.json lacks (`load_config`).
       show_progress: progress bars.
       chunk: trajectories per jitted call.
+      notify: receives the lines about skipped checkpoints and a torn metrics line.
 
     Returns:
       The contents of ``eval.json``.
+
+    Raises:
+      ValueError: before the evaluation's compute, a missing or mismatched dataset, a bad
+        metrics.jsonl line, or no checkpoint that restores (each naming the file).
     """
     workdir = pathlib.Path(workdir)
     config = load_config(workdir, defaults)
     dataset = data.load_dataset(config.dataset.path)
+    # The data the run trained on, or refuse: a dataset regenerated since is another one.
+    # Only the fields config.json itself holds count (defaults are not what the run used).
+    stored_generation = json.loads((workdir / "config.json").read_text()).get("dataset", {}).get("generation", {})
+    data.check_generation(config.dataset.path, dataset.metadata, stored_generation, source=str(workdir / "config.json"))
+    metrics_path = workdir / "metrics.jsonl"
+    records = read_metrics(metrics_path, notify=notify) if metrics_path.exists() else []  # before the long work
     splits = windows.split_trajectories(
         dataset.images.shape[0],
         test_fraction=config.dataset.test_fraction,
@@ -319,7 +354,7 @@ def evaluate_workdir(
     spec = train.model_spec_from_config(config, dataset)
     protocol = evaluate.Protocol(int(config.eval.first_scored_frame), int(config.eval.horizon))
     protocol.check(dataset.images.shape[1], evaluate.CONDITIONING_FRAMES[spec.dynamics])
-    variables, step = restore_variables(spec, config, workdir, checkpoint)
+    variables, step = restore_variables(spec, config, workdir, checkpoint, notify=notify)
     mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
     rows, results, seconds = {}, {}, {}
     for split in ("train", "val", "test"):
@@ -338,7 +373,6 @@ def evaluate_workdir(
     latent_val = None
     if "val" in results:
         latent_val, _ = latent_report(spec, variables, dataset, splits["val"], results["val"], protocol)
-    records = read_metrics(workdir / "metrics.jsonl") if (workdir / "metrics.jsonl").exists() else []
     figure_paths = _figures(
         workdir, spec, variables, dataset, splits["test"], results["test"], protocol,
         latent, curves, records, rows["test"],

@@ -10,12 +10,14 @@ batch order is a function of the step (`so3jax.windows.WindowOrder`), so the res
 sees exactly the batches the uninterrupted one would.
 """
 
+import contextlib
 import dataclasses
 import json
 import logging
 import math
 import pathlib
 import time
+from collections.abc import Callable
 
 import jax
 import ml_collections
@@ -24,12 +26,13 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm.auto import tqdm
 
-from so3jax import data, evaluate, inertia, train_step, windows
-from so3jax.checkpoints import RunCheckpoints
+from so3jax import data, evaluate, inertia, networks, train_step, windows
+from so3jax.checkpoints import CheckpointError, RunCheckpoints
 from so3jax.losses import LossWeights
 from so3jax.metrics_log import MetricsLog
 from so3jax.model import ModelSpec
 from so3jax.networks import DECODER_KINDS
+from so3jax.workdir_lock import hold_workdir
 
 # Images per chunk of the convolution blocks on CPU (BUILD_NOTES.md, "Speed").
 CPU_CONV_CHUNK_SIZE = 80
@@ -92,8 +95,8 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         if get(path) not in choices:
             raise ValueError(f"config.{path} must be one of {choices}, got {get(path)!r}")
     for path in _POSITIVE:
-        if not get(path) > 0:
-            raise ValueError(f"config.{path} must be positive, got {get(path)!r}")
+        if not (get(path) > 0 and math.isfinite(get(path))):
+            raise ValueError(f"config.{path} must be positive and finite, got {get(path)!r}")
     for path in _NON_NEGATIVE:
         if not get(path) >= 0:
             raise ValueError(f"config.{path} must be non-negative, got {get(path)!r}")
@@ -101,16 +104,31 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError(
             f"config.training.seq_len must be at least 3 (2 frames condition, 1 is predicted), got {config.training.seq_len}"
         )
-    if config.training.num_steps <= 0 and not config.training.num_epochs > 0:
-        raise ValueError("config.training.num_steps or config.training.num_epochs must be positive")
+    num_steps = config.training.num_steps
+    if not (num_steps > 0 or num_steps == -1):
+        raise ValueError(
+            f"config.training.num_steps must be positive, or -1 to train config.training.num_epochs epochs; got {num_steps!r}"
+        )
+    if num_steps == -1 and not (config.training.num_epochs > 0 and math.isfinite(config.training.num_epochs)):
+        raise ValueError(
+            "config.training.num_steps is -1 (train config.training.num_epochs epochs), so config.training.num_epochs "
+            f"must be positive and finite; got {config.training.num_epochs!r}"
+        )
     for name in LossWeights._fields:
         weight = config.loss_weights[name]
         if not (np.isfinite(weight) and weight >= 0):
             raise ValueError(f"config.loss_weights.{name} must be finite and non-negative, got {weight!r}")
     initial = np.asarray(config.model.initial_inertia, dtype=float)
-    if initial.shape != (3,) or not np.all(initial > 0):
+    if initial.shape != (3,) or not np.all(initial > 0) or not np.all(np.isfinite(initial)):
         raise ValueError(
             f"config.model.initial_inertia must be 3 positive principal moments, got {config.model.initial_inertia!r}"
+        )
+    low, middle, high = np.sort(initial)
+    if low + middle < high * (1 - 1e-6):
+        raise ValueError(
+            f"config.model.initial_inertia {tuple(config.model.initial_inertia)} breaks the triangle inequality "
+            f"J1 + J2 >= J3 of every real body ({low:g} + {middle:g} < {high:g}); choose moments with each at most "
+            "the sum of the other two, e.g. (1.0, 1.0, 1.0)"
         )
     if config.model.unpool_with_ground_truth_indices and config.model.decoder_kind != "mirror":
         raise ValueError(
@@ -121,6 +139,13 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError(
             "config.model.unpool_with_ground_truth_indices needs config.model.predictions_train_decoder=True "
             "(one decoder call unpools reconstructions and predictions alike)"
+        )
+    size_problem = networks.image_size_problem(config.dataset.generation.image_size, config.model.decoder_kind)
+    if size_problem:
+        raise ValueError(
+            f"config.dataset.generation.image_size={config.dataset.generation.image_size} does not suit "
+            f"config.model.decoder_kind={config.model.decoder_kind!r}: {size_problem}; change one of them "
+            "(config.model.decoder_kind='ray' takes any size)"
         )
     fractions = (config.dataset.test_fraction, config.dataset.val_fraction)
     if not (0 <= fractions[0] < 1 and 0 <= fractions[1] < 1 and sum(fractions) < 1):
@@ -194,13 +219,43 @@ def _check_finite(state: train_step.TrainState) -> None:
         )
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> train_step.TrainState:
+def check_dataset_inertia(dataset: data.RigidBodyDataset, path: str, notify: Callable[[str], None]) -> None:
+    """Warns when a dataset's J is not one of a real body (made with ``allow_nonphysical_inertia``).
+
+    Args:
+      dataset: the loaded dataset.
+      path: its directory, for the message.
+      notify: receives the warning.
+    """
+    true_inertia = np.linalg.inv(dataset.inverse_inertia)
+    try:
+        inertia.validate_inertia(0.5 * (true_inertia + true_inertia.T), name=f"the J of dataset {path}", strict=True)
+    except ValueError as error:
+        moments = np.asarray(inertia.normalised_principal_moments(true_inertia))
+        notify(
+            f"warning: {error}. It was made with allow_nonphysical_inertia; the learned J is a physical one and "
+            f"cannot match it, and the true_normalised_moments logged, {np.round(moments, 4).tolist()}, are those "
+            "of this non-physical J"
+        )
+
+
+def train_and_evaluate(
+    config: ml_collections.ConfigDict,
+    workdir: str | pathlib.Path,
+    *,
+    notify: Callable[[str], None] = logging.warning,
+) -> train_step.TrainState:
     """Trains (or resumes training of) the model a config describes.
+
+    The workdir is locked for the run (`so3jax.workdir_lock`); a resumed run says from
+    which step, a finished one that it only writes the autoencoder report.
 
     Args:
       config: a config from ``experiments/configs``; ``config.dataset.path`` must name a
         dataset directory on disk (``experiments.run`` generates it when missing).
       workdir: directory for checkpoints, ``metrics.jsonl`` and TensorBoard events.
+      notify: receives the lines a user should read (resume point, skipped checkpoints,
+        repaired metrics, warnings about the dataset).
 
     Returns:
       The final train state.
@@ -208,6 +263,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     validate_config(config)
     workdir = pathlib.Path(workdir)
     dataset = data.load_dataset(config.dataset.path)
+    check_dataset_inertia(dataset, config.dataset.path, notify)
+    size_problem = networks.image_size_problem(int(dataset.images.shape[2]), config.model.decoder_kind)
+    if size_problem:
+        raise ValueError(
+            f"dataset {config.dataset.path} has {dataset.images.shape[2]}x{dataset.images.shape[3]} frames and "
+            f"config.model.decoder_kind={config.model.decoder_kind!r}: {size_problem}; regenerate the data with another "
+            "image_size or use config.model.decoder_kind='ray'"
+        )
     num_trajectories, num_frames = dataset.images.shape[:2]
     splits = windows.split_trajectories(
         num_trajectories,
@@ -221,7 +284,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
         raise ValueError("config.recipe.seq_len_curriculum needs config.training.num_steps > 0 (not epochs)")
     for _, length in stages:
         if length > num_frames:
-            raise ValueError(f"config.recipe.seq_len_curriculum: seq_len {length} exceeds the {num_frames} frames")
+            field = "config.recipe.seq_len_curriculum" if len(stages) > 1 else "config.training.seq_len"
+            raise ValueError(
+                f"{field}: a window of {length} frames is longer than the {num_frames} frames of each trajectory of "
+                f"{config.dataset.path}; use at most {num_frames}"
+            )
     order = windows.CurriculumOrder(stages, len(splits["train"]), num_frames, training.batch_size, seed=config.seed)
     total_steps = (
         int(training.num_steps) if training.num_steps > 0 else math.ceil(training.num_epochs * order.steps_per_epoch())
@@ -233,17 +300,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     )  # fmt: skip
     spec = model_spec_from_config(config, dataset)
     recipe = recipe_from_config(config, total_steps)
-    state = _train(spec, recipe, loop, order, dataset, splits, workdir)
-    if jax.process_index() == 0:
-        report = autoencoder_report(spec, state, dataset, splits)
-        (workdir / "autoencoder_report.json").write_text(json.dumps(report, indent=2) + "\n")
-        for split, figures in report.items():
-            logging.info(
-                "%s: reconstruction MSE %.5f (mean image %.5f)",
-                split,
-                figures["reconstruction_mse"],
-                figures["mean_image_mse"],
-            )
+    is_chief = jax.process_index() == 0
+    with hold_workdir(workdir, notify=notify) if is_chief else contextlib.nullcontext():
+        state = _train(spec, recipe, loop, order, dataset, splits, workdir, notify)
+        if is_chief:
+            report = autoencoder_report(spec, state, dataset, splits)
+            (workdir / "autoencoder_report.json").write_text(json.dumps(report, indent=2) + "\n")
+            for split, figures in report.items():
+                logging.info(
+                    "%s: reconstruction MSE %.5f (mean image %.5f)",
+                    split,
+                    figures["reconstruction_mse"],
+                    figures["mean_image_mse"],
+                )
     return state
 
 
@@ -259,7 +328,7 @@ def autoencoder_report(spec: ModelSpec, state: train_step.TrainState, dataset, s
 
 
 def _train(
-    spec, recipe, loop: LoopSpec, order: windows.CurriculumOrder, dataset, splits, workdir: pathlib.Path
+    spec, recipe, loop: LoopSpec, order: windows.CurriculumOrder, dataset, splits, workdir: pathlib.Path, notify
 ) -> train_step.TrainState:
     devices = jax.devices()
     if loop.batch_size % len(devices):
@@ -282,18 +351,36 @@ def _train(
     optimizer = train_step.make_optimizer(recipe)
     init_key, train_key = jax.random.split(jax.random.key(loop.seed))
     state = jax.jit(lambda: train_step.init_train_state(spec, optimizer, key=init_key), out_shardings=replicated)()
-    checkpoints = RunCheckpoints(workdir, keep=loop.keep_checkpoints)
-    if checkpoints.latest_step() is not None:
-        try:
-            state = checkpoints.restore(state)
-        except (ValueError, KeyError, TypeError) as error:
-            checkpoints.close()
-            raise ValueError(
-                f"cannot resume from {workdir / 'checkpoints'}: its state does not match this config's model "
-                f"(another config, or an older so3jax); use a fresh --workdir. {str(error)[:300]}"
-            ) from error
-        logging.info("resumed from step %d in %s", int(_host(state.step)), workdir)
-    start_step = int(_host(state.step))
+    checkpoints = RunCheckpoints(workdir, keep=loop.keep_checkpoints, notify=notify)
+    try:
+        resumed = checkpoints.steps()
+        if resumed:
+            try:
+                state = checkpoints.restore(state)
+            except CheckpointError as error:
+                raise ValueError(
+                    f"cannot resume from {workdir / 'checkpoints'}: {error}. If this workdir was trained with another "
+                    "config (or an older so3jax), use a fresh --workdir; if its checkpoints are damaged, move the "
+                    "damaged step directories away and rerun"
+                ) from None
+        start_step = int(_host(state.step))
+        if resumed and start_step < resumed[0] and is_chief:
+            checkpoints.set_aside_after(start_step)
+        if not resumed:
+            notify(f"{workdir}: a fresh run, step 0 of {loop.total_steps}")
+        elif start_step < loop.total_steps:
+            notify(f"{workdir}: resumed from step {start_step} of {loop.total_steps}")
+        else:
+            notify(
+                f"{workdir}: already finished at step {start_step} (of {loop.total_steps}); nothing to train, "
+                "writing the autoencoder report only"
+            )
+        if start_step < loop.total_steps and is_chief:
+            checkpoints.check_free_space(state)
+        log = MetricsLog(workdir, enabled=is_chief, start_step=start_step, notify=notify)
+    except BaseException:
+        checkpoints.close()
+        raise
 
     step_fn = jax.jit(train_step.make_train_step(spec, optimizer, recipe), donate_argnums=(0,))
     eval_fn = jax.jit(train_step.make_eval_step(spec, recipe))
@@ -301,8 +388,8 @@ def _train(
 
     true_moments = np.asarray(inertia.normalised_principal_moments(np.linalg.inv(dataset.inverse_inertia)))
     true_speed = train_step.true_rad_per_frame(np.asarray(dataset.rotations[splits["train"][:64]]))
-    log = MetricsLog(workdir, enabled=is_chief)
     pending, tick, last_logged = [], time.perf_counter(), start_step
+    first_row_after = start_step if start_step > 0 else None  # marks the first row of a resumed run
     progress = tqdm(total=loop.total_steps, initial=start_step, desc="train", unit="step", disable=not is_chief)
     try:
         for step in range(start_step, loop.total_steps):
@@ -327,8 +414,10 @@ def _train(
                     true_normalised_moments=true_moments, true_rad_per_frame=true_speed,
                     steps_per_second=(done - last_logged) / elapsed,
                     images_per_second=(done - last_logged) * loop.batch_size * order.seq_len(step) / elapsed,
-                    seq_len=order.seq_len(step),
+                    seq_len=order.seq_len(step), steps_averaged=len(host),
                 )  # fmt: skip
+                if first_row_after is not None:
+                    summary["resumed_from_step"], first_row_after = first_row_after, None
                 log.write(done, "train", summary)
                 progress.set_postfix(
                     loss=f"{summary['total']:.4g}", ae=f"{summary['ae']:.4f}", dyn=f"{summary['dyn']:.4f}"
@@ -345,8 +434,10 @@ def _train(
             progress.update(1)
     finally:
         progress.close()
-        checkpoints.close()
-        log.close()
+        try:
+            checkpoints.close()
+        finally:
+            log.close()
     return state
 
 
