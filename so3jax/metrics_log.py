@@ -9,6 +9,7 @@ reported and dropped, and so are the lines logged after the checkpoint the run r
 from (the steps it is about to redo). Readers name the file and line of a bad record.
 """
 
+import errno
 import json
 import logging
 import os
@@ -156,7 +157,8 @@ class MetricsLog:
         try:
             written = os.write(self._descriptor, line)
             if written != len(line):
-                raise OSError(28, f"short write ({written} of {len(line)} bytes)")
+                # A regular file writes short only when the disk is full.
+                raise OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)} ({written} of {len(line)} bytes written)")
         except OSError as error:
             try:
                 os.ftruncate(self._descriptor, size)

@@ -231,7 +231,8 @@ def check_dataset_inertia(dataset: data.RigidBodyDataset, path: str, notify: Cal
     try:
         inertia.validate_inertia(0.5 * (true_inertia + true_inertia.T), name=f"the J of dataset {path}", strict=True)
     except ValueError as error:
-        moments = np.asarray(inertia.normalised_principal_moments(true_inertia))
+        eigenvalues = np.linalg.eigvalsh(0.5 * (true_inertia + true_inertia.T))
+        moments = eigenvalues / eigenvalues.sum()  # float64: the figures the log will show, rounded
         notify(
             f"warning: {error}. It was made with allow_nonphysical_inertia; the learned J is a physical one and "
             f"cannot match it, and the true_normalised_moments logged, {np.round(moments, 4).tolist()}, are those "

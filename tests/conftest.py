@@ -7,6 +7,8 @@ float64 reference: those take the `x64` fixture or enter `jax.enable_x64(True)`.
 import atexit
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 
 import jax
@@ -41,3 +43,18 @@ def x64():
     """Computes in float64 for the duration of a test (comparisons with float64 oracles)."""
     with jax.enable_x64(True):
         yield
+
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """A 10 x 12-frame uniform-prism dataset at 28x28 that the test config trains on."""
+    out_dir = tmp_path_factory.mktemp("data") / "tiny_prism"
+    command = [
+        sys.executable, "-m", "datagen.generate", "--config=datagen/configs/tiny.py", f"--out_dir={out_dir}",
+        "--config.num_trajectories=10", "--config.num_frames=12",
+    ]  # fmt: skip
+    subprocess.run(command, cwd=REPO, check=True, capture_output=True)
+    return out_dir

@@ -126,7 +126,9 @@ def test_an_out_dir_that_is_not_a_dataset_is_left_alone(tmp_path):
     out_dir = tmp_path / "notes"
     out_dir.mkdir()
     (out_dir / "thesis.tex").write_text("precious")
-    with pytest.raises(ValueError, match="is not empty and is not a dataset"):
+    # Names the file whose absence makes it no dataset, and what to do.
+    message = r"exists and is not empty \(thesis.tex\) but has no metadata.json, so it is not a dataset; .*remove it"
+    with pytest.raises(ValueError, match=message):
         generate.generate_dataset(_request(out_dir), show_progress=False)
     assert [path.name for path in out_dir.iterdir()] == ["thesis.tex"]
     (tmp_path / "file").write_text("")
@@ -164,3 +166,22 @@ def test_a_failing_worker_is_reported_and_cleaned_up(tmp_path):
     with pytest.raises(RuntimeError, match="render worker failed"):
         generate.write_planned_dataset(broken, show_progress=False)
     assert not out_dir.exists() and _leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("size", [16, 20, 28, 30, 32, 34])
+def test_the_image_sizes_said_to_suit_a_decoder_are_those_its_model_builds_at(size):
+    import jax
+
+    from so3jax import model, networks
+
+    for kind in networks.DECODER_KINDS:
+        spec = model.ModelSpec(image_size=size, decoder_kind=kind, frame_dt=1.0)
+        try:
+            variables = jax.eval_shape(lambda spec=spec: model.init_variables(spec, key=jax.random.key(0)))
+            images = jax.eval_shape(
+                lambda v, spec=spec: model.decode(spec, v, jax.numpy.tile(jax.numpy.eye(3), (2, 1, 1))), variables
+            )
+            builds = images[0].shape[-3:] == (size, size, 3)
+        except ValueError:
+            builds = False
+        assert builds == (networks.image_size_problem(size, kind) is None), (size, kind)

@@ -1,7 +1,8 @@
 """so3jax.train and so3jax.train_step on the test config: learning, resume, sharding, NaN.
 
-One tiny dataset is generated per session with the datagen command line; each run here
-trains a few steps of the test config (experiments/configs/test.py) on it.
+One tiny dataset is generated per session with the datagen command line (the
+`tiny_dataset` fixture of conftest.py); each run here trains a few steps of the test
+config (experiments/configs/test.py) on it.
 """
 
 import json
@@ -21,17 +22,6 @@ from so3jax import data, metrics_log, model, train, train_step, windows
 from so3jax.model import ModelSpec
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-@pytest.fixture(scope="session")
-def tiny_dataset(tmp_path_factory):
-    out_dir = tmp_path_factory.mktemp("data") / "tiny_prism"
-    command = [
-        sys.executable, "-m", "datagen.generate", "--config=datagen/configs/tiny.py", f"--out_dir={out_dir}",
-        "--config.num_trajectories=10", "--config.num_frames=12",
-    ]  # fmt: skip
-    subprocess.run(command, cwd=REPO, check=True, capture_output=True)
-    return out_dir
 
 
 def make_config(dataset_dir, **training):
@@ -110,6 +100,13 @@ def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_pat
         ("training.batch_size", 0, "must be positive"),
         ("loss_weights.energy", float("inf"), "must be finite"),
         ("model.initial_inertia", (1.0, -1.0, 1.0), "must be 3 positive"),
+        # No moment may exceed the sum of the other two: 1 + 1 < 3.
+        ("model.initial_inertia", (1.0, 1.0, 3.0), r"\(1.0, 1.0, 3.0\) breaks the triangle inequality"),
+        # 0 trained 1000 epochs before; only -1 means "use num_epochs".
+        ("training.num_steps", 0, "must be positive, or -1 to train config.training.num_epochs epochs"),
+        ("training.num_steps", -5, "must be positive, or -1"),
+        ("optimizer.learning_rate_networks", float("inf"), "must be positive and finite"),
+        ("optimizer.learning_rate_dynamics", float("nan"), "must be positive and finite"),
     ],
 )
 def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_path, field, value, message):
@@ -185,3 +182,63 @@ def test_an_existing_dataset_is_reused_only_when_it_matches_the_config(tiny_data
     config.dataset.generation.num_frames = 20
     with pytest.raises(ValueError, match="num_frames=12 but config.dataset.generation.num_frames=20"):
         datasets.ensure_dataset(config, show_progress=False)
+
+
+def test_a_window_longer_than_the_trajectories_names_seq_len(tiny_dataset, tmp_path):
+    with pytest.raises(ValueError, match=r"^config\.training\.seq_len: a window of 20 frames is longer than the 12"):
+        train.train_and_evaluate(make_config(tiny_dataset, training__seq_len=20), tmp_path)
+    curriculum = dict(training__num_steps=8, recipe__seq_len_curriculum="0:3,4:13")
+    with pytest.raises(ValueError, match=r"^config\.recipe\.seq_len_curriculum: a window of 13 frames"):
+        train.train_and_evaluate(make_config(tiny_dataset, **curriculum), tmp_path)
+    assert not (tmp_path / "checkpoints").exists()
+
+
+def test_an_image_size_the_decoder_cannot_make_is_refused_before_generation(tiny_dataset, tmp_path):
+    config = make_config(tiny_dataset)
+    config.dataset.generation.image_size = 30
+    with pytest.raises(ValueError, match=r"image_size=30 does not suit config.model.decoder_kind='mirror'"):
+        train.validate_config(config)
+    config.model.decoder_kind = "ray"  # the ray decoder renders any size
+    train.validate_config(config)
+
+
+def test_a_dataset_with_a_non_physical_inertia_is_warned_about_before_training(tmp_path, monkeypatch):
+    from datagen import generate
+    from datagen.configs import tiny
+
+    generation = tiny.get_config()
+    generation.update(preset="paper_nu_cube", simulator="lie_poisson", allow_nonphysical_inertia=True)
+    generation.update(num_trajectories=4, num_frames=6)
+    out_dir = generate.generate_dataset(
+        generate.request_from_config(generation, out_dir=tmp_path / "nu"), show_progress=False
+    )
+    true_inertia = np.linalg.inv(data.load_dataset(out_dir).inverse_inertia)
+    assert np.linalg.eigvalsh(true_inertia)[0] < 0  # the paper's appendix J^-1: not positive definite
+
+    class Stop(Exception):
+        pass
+
+    def stop(*args, **kwargs):
+        raise Stop
+
+    monkeypatch.setattr(train, "_train", stop)
+    heard = []
+    config = make_config(out_dir, training__seq_len=3)
+    config.dataset.generation.update(preset="paper_nu_cube", num_trajectories=4, num_frames=6)
+    with pytest.raises(Stop):
+        train.train_and_evaluate(config, tmp_path / "run", notify=heard.append)
+    assert len(heard) == 1 and "is not positive definite" in heard[0] and "allow_nonphysical_inertia" in heard[0]
+    expected = np.round(np.linalg.eigvalsh(true_inertia) / np.trace(true_inertia), 4).tolist()
+    assert str(expected) in heard[0]
+
+
+def test_a_finished_run_says_so_and_only_writes_its_report(tiny_dataset, tmp_path):
+    train.train_and_evaluate(make_config(tiny_dataset, training__num_steps=2), tmp_path)
+    before = (tmp_path / "metrics.jsonl").read_text()
+    heard = []
+    state = train.train_and_evaluate(make_config(tiny_dataset, training__num_steps=2), tmp_path, notify=heard.append)
+    assert int(state.step) == 2
+    assert heard == [
+        f"{tmp_path}: already finished at step 2 (of 2); nothing to train, writing the autoencoder report only"
+    ]
+    assert (tmp_path / "metrics.jsonl").read_text() == before
