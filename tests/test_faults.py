@@ -266,8 +266,8 @@ def test_a_killed_multi_worker_datagen_s_partial_directory_is_removed_by_the_nex
     os.killpg(generator.pid, signal.SIGKILL)
     generator.wait()
     assert partial[0].is_dir() and not out_dir.exists()
-    # Another generator's live partial directory, and another host's, are left alone.
-    live = tmp_path / f".dataset.partial-{socket.gethostname()}-{os.getpid()}"
+    # A live process's partial directory, and another host's, are left alone.
+    live = tmp_path / f".dataset.partial-{socket.gethostname()}-{os.getppid()}"  # a live process
     elsewhere = tmp_path / ".dataset.partial-otherhost-1"
     live.mkdir()
     elsewhere.mkdir()
