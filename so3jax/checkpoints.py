@@ -49,7 +49,14 @@ def short_reason(error: BaseException, limit: int = 240) -> str:
 
 
 def is_out_of_space(error: BaseException) -> bool:
-    """Whether an error, or anything in its chain, is a full disk (ENOSPC)."""
+    """Whether an error, or anything in its chain, is a full disk (ENOSPC).
+
+    Args:
+      error: the exception raised while saving.
+
+    Returns:
+      True for a full disk.
+    """
     seen = error
     while seen is not None:
         if getattr(seen, "errno", None) == 28 or "No space left on device" in str(seen):
@@ -59,7 +66,14 @@ def is_out_of_space(error: BaseException) -> bool:
 
 
 def state_bytes(state: Any) -> int:
-    """Raw bytes of the arrays of a state pytree (PRNG keys excluded)."""
+    """Raw bytes of the arrays of a state pytree (PRNG keys excluded).
+
+    Args:
+      state: a pytree of arrays or of ``jax.ShapeDtypeStruct``.
+
+    Returns:
+      The bytes, before orbax's compression.
+    """
     total = 0
     for leaf in jax.tree.leaves(state):
         dtype = getattr(leaf, "dtype", None)
