@@ -13,17 +13,7 @@ from datagen import custom_body, generate
 from experiments.configs.default import dataset_path
 from so3jax import data
 
-# Generation fields that define the data; num_workers, for one, does not.
-DEFINING_FIELDS = (
-    "preset",
-    "simulator",
-    "num_trajectories",
-    "num_frames",
-    "dt",
-    "angular_momentum_norm",
-    "seed",
-    "image_size",
-)
+DEFINING_FIELDS = data.DEFINING_FIELDS
 
 
 def resolve_dataset_path(config: ml_collections.ConfigDict) -> pathlib.Path:
@@ -76,13 +66,7 @@ def ensure_dataset(config: ml_collections.ConfigDict, *, show_progress: bool = T
             raise ValueError("config.dataset.generation." + "\nconfig.dataset.generation.".join(problems))
     if (path / data.METADATA_FILE).exists():
         metadata = data.load_dataset(path).metadata
-        for field in DEFINING_FIELDS:
-            stored = metadata.get(field)
-            if stored is not None and stored != generation[field]:
-                raise ValueError(
-                    f"dataset {path} has {field}={stored!r} but config.dataset.generation.{field}={generation[field]!r}; "
-                    "point config.dataset.path elsewhere or remove the directory"
-                )
+        data.check_generation(path, metadata, generation, source="the config")
         if generation.preset == custom_body.PRESET_NAME:
             _check_custom_body(path, metadata, generation)
         return path
