@@ -53,11 +53,13 @@ class FrameAlignment(NamedTuple):
       body: ``(3, 3)`` the constant ``B``; a body-frame vector ``x`` of the true body
         frame is ``B x`` in the latent body frame.
       residual_rad: mean angle between ``C R_true B^T`` and ``R_enc``.
+      angles_rad: ``(N, T)`` that angle for every frame.
     """
 
     world: np.ndarray
     body: np.ndarray
     residual_rad: float
+    angles_rad: np.ndarray | None = None
 
 
 def align_latent_frame(encoded: np.ndarray, true: np.ndarray, *, iterations: int = 50) -> FrameAlignment:
@@ -87,7 +89,9 @@ def align_latent_frame(encoded: np.ndarray, true: np.ndarray, *, iterations: int
     world = nearest_rotation(np.einsum("nij,jk,nlk->il", flat_encoded, body, flat_true))
     aligned = world @ flat_true @ body.T
     residual = ScipyRotation.from_matrix(np.swapaxes(aligned, -1, -2) @ flat_encoded).magnitude()
-    return FrameAlignment(world=world, body=body, residual_rad=float(np.mean(residual)))
+    return FrameAlignment(
+        world=world, body=body, residual_rad=float(np.mean(residual)), angles_rad=residual.reshape(encoded.shape[:2])
+    )
 
 
 def normalised_moments(inertia_tensor: np.ndarray) -> np.ndarray:

@@ -391,3 +391,83 @@ def save_horizon_curves(path, curves: Mapping, *, scored_frames, ylabel: str = "
     ax.set(title="rollout error per predicted step", xlabel="predicted frame", ylabel=ylabel)
     ax.legend()
     return _save_figure(figure, path)
+
+
+def save_image_grid(path, images, *, columns: int, title: str = "", labels: Sequence[str] | None = None) -> Path:
+    """A PNG grid of images, ``columns`` a row (e.g. a learned body rendered over a grid of poses).
+
+    Args:
+      path: the file to write.
+      images: ``(n, H, W, 3)`` in [0, 1].
+      columns: images a row.
+      title: an optional title.
+      labels: optional ``n`` captions.
+
+    Returns:
+      The path written.
+    """
+    dims: dict[str, int] = {}
+    array = _shaped("images", images, ("n", "H", "W", 3), dims)
+    if columns < 1:
+        raise ValueError(f"columns must be positive, got {columns}")
+    if labels is not None and len(labels) != dims["n"]:
+        raise ValueError(f"labels must have {dims['n']} entries, got {len(labels)}")
+    rows = math.ceil(dims["n"] / columns)
+    figure = Figure(figsize=(1.1 * columns + 0.2, 1.2 * rows + (0.5 if title else 0.1)), layout="tight")
+    axes = figure.subplots(rows, columns, squeeze=False)
+    for index, ax in enumerate(axes.ravel()):
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if index < dims["n"]:
+            ax.imshow(np.clip(array[index], 0.0, 1.0), interpolation="nearest")
+            if labels is not None:
+                ax.set_title(labels[index], fontsize=7)
+        else:
+            ax.axis("off")
+    if title:
+        figure.suptitle(title, fontsize=10)
+    return _save_figure(figure, path)
+
+
+AXIS_COLORS = ("tab:red", "tab:green", "tab:blue")
+
+
+def save_principal_axes(path, frames, learned_axes, true_axes=None, *, frame_indices, title: str = "") -> Path:
+    """Test frames with the principal axes of ``J`` drawn over them, learned and true.
+
+    Args:
+      path: the file to write.
+      frames: ``(n, H, W, 3)`` frames in [0, 1].
+      learned_axes: ``(n, 3, 2)`` image-plane end points (pixel column, row) of the three
+        learned principal axes (smallest moment first) drawn from the image centre.
+      true_axes: optional ``(n, 3, 2)`` the same for the true axes (dashed).
+      frame_indices: ``n`` labels.
+      title: an optional title.
+
+    Returns:
+      The path written.
+    """
+    dims: dict[str, int] = {}
+    images = _shaped("frames", frames, ("n", "H", "W", 3), dims)
+    learned = _shaped("learned_axes", learned_axes, ("n", 3, 2), dims)
+    truth = None if true_axes is None else _shaped("true_axes", true_axes, ("n", 3, 2), dims)
+    labels = _shaped("frame_indices", frame_indices, ("n",), dims)
+    figure = Figure(figsize=(1.6 * dims["n"] + 0.2, 2.0 + (0.4 if title else 0.0)), layout="tight")
+    axes = figure.subplots(1, dims["n"], squeeze=False)[0]
+    centre = (dims["W"] - 1) / 2.0, (dims["H"] - 1) / 2.0
+    for index, ax in enumerate(axes):
+        ax.imshow(np.clip(images[index], 0.0, 1.0), interpolation="nearest")
+        for axis in range(3):
+            for points, style in ((learned, "-"), (truth, "--")):
+                if points is None:
+                    continue
+                end = points[index, axis]
+                ax.plot([centre[0], end[0]], [centre[1], end[1]], style, color=AXIS_COLORS[axis], linewidth=1.2)
+        ax.set_xlim(-0.5, dims["W"] - 0.5)
+        ax.set_ylim(dims["H"] - 0.5, -0.5)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f"t={int(labels[index])}", fontsize=8)
+    if title:
+        figure.suptitle(title, fontsize=9)
+    return _save_figure(figure, path)

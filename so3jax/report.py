@@ -23,10 +23,11 @@ import tempfile
 import time
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from so3jax import alignment, baselines, data, evaluate, figures, model, train, train_step, windows
+from so3jax import alignment, baselines, data, evaluate, figures, model, splats, train, train_step, windows
 from so3jax.checkpoints import CheckpointError, RunCheckpoints
 from so3jax.metrics_log import read_metrics
 
@@ -152,6 +153,8 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
             "world_rotation": frame_alignment.world.tolist(),
             "body_rotation": frame_alignment.body.tolist(),
             "residual_rad": frame_alignment.residual_rad,
+            "residual_median_rad": float(np.median(frame_alignment.angles_rad)),
+            "fraction_within_0.2_rad": float(np.mean(frame_alignment.angles_rad < 0.2)),
         },
         "encoded_rad_per_frame": float(encoded_speed),
         "true_rad_per_frame": float(true_speed),
@@ -265,11 +268,57 @@ def _figures(
             out / "momentum.png", curves["times"], curves["true_momenta"], curves["encoded_momenta"],
             curves["predicted_momenta"],
         )  # fmt: skip
+        written["principal_axes"] = figures.save_principal_axes(
+            out / "principal_axes.png", frames[0, first:count][columns], *_axis_overlays(
+                dataset, result.encoded_rotations[0, first:count][columns],
+                curves["aligned_true_rotations"][first:count][columns], latent, frames.shape[2],
+            ), frame_indices=[int(first + c) for c in columns],
+            title="principal axes of J, learned (solid) and true (dashed), smallest moment red",
+        )  # fmt: skip
         written["energy"] = figures.save_energy_and_casimir(
             out / "energy.png", curves["times"],
             **{f"{kind}_{what}": curves[f"{kind}_{what}"] for kind in ("true", "encoded", "predicted") for what in ("energy", "norm")},
         )  # fmt: skip
+    body_path = workdir / "pose_init" / "refine.npz"
+    if body_path.is_file():
+        with np.load(body_path) as stored:
+            body = splats.SplatBody(*(jnp.asarray(stored[f"body_{name}"]) for name in splats.SplatBody._fields))
+        camera = splats.Camera.from_metadata(dataset.metadata)
+        encoded = jnp.asarray(result.encoded_rotations[:STRIP_TRAJECTORIES, first:count][:, columns], jnp.float32)
+        renders = splats.render_many(body, encoded.reshape(-1, 3, 3), camera, frames.shape[2])
+        written["splat_body"] = figures.save_image_strip(
+            out / "splat_body.png", frames[:, first:count][:, columns], np.asarray(renders).reshape(
+                *encoded.shape[:2], *frames.shape[2:]), frame_indices=[int(first + c) for c in columns],
+            title="test frames, and the body found by the pose search rendered at the encoder's rotation",
+        )  # fmt: skip
     return {name: str(path.relative_to(workdir)) for name, path in written.items()}
+
+
+def _axis_overlays(dataset, encoded, aligned_true, latent, image_size: int):
+    """Image-plane end points of the learned and true principal axes (`figures.save_principal_axes`).
+
+    The learned axes are the eigenvectors of the learned ``J`` carried to the world by
+    each frame's encoded rotation; the true ones those of the true ``J`` carried by the
+    aligned true rotation (``C R_true B^T``, with ``B`` taking them to the latent frame).
+    Each is drawn from the centre to its point at half the view's half-height, projected
+    through the dataset's camera.
+    """
+    camera = splats.Camera.from_metadata(dataset.metadata)
+    length = 0.5 * camera.distance / camera.focal
+    body = np.asarray(latent["alignment"]["body_rotation"])
+    _, learned_axes = np.linalg.eigh(np.asarray(latent["inertia"]["learned_inertia"]))
+    _, true_axes = np.linalg.eigh(np.asarray(latent["inertia"]["true_inertia"]))
+
+    def project(rotations, axes):
+        points = length * np.einsum("nij,jk->nki", rotations, axes)  # (n, axis, xyz)
+        depth = camera.distance - points[..., 2]
+        x, y = camera.focal * points[..., 0] / depth, camera.focal * points[..., 1] / depth
+        return np.stack([(x + 1) / 2 * image_size - 0.5, (1 - y) / 2 * image_size - 0.5], axis=-1)
+
+    # Sign-free axes: flip each true axis to the side of its learned counterpart.
+    in_latent = body @ true_axes
+    in_latent = in_latent * np.sign(np.sum(in_latent * learned_axes, axis=0) + 1e-12)
+    return project(np.asarray(encoded, np.float64), learned_axes), project(np.asarray(aligned_true), in_latent)
 
 
 # The paper's weights of L_latent_R, L_latent_pi and L_energy (configs/default.py).
