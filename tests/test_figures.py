@@ -77,11 +77,18 @@ def _png_calls(rng):
         "energy.png": (figures.save_energy_and_casimir, (times,), dict(zip(invariant_names, invariants, strict=True))),
         "loss.png": (figures.save_loss_curves, (records,), {}),
         "horizon.png": (figures.save_horizon_curves, (horizon,), {"scored_frames": range(2, 2 + T)}),
+        "grid.png": (figures.save_image_grid, (images[0, 0],), {"columns": 2, "labels": [str(t) for t in range(T)]}),
+        "axes.png": (
+            figures.save_principal_axes,
+            (images[0, 0], rng.uniform(0, SIZE, size=(T, 3, 2)), rng.uniform(0, SIZE, size=(T, 3, 2))),
+            {"frame_indices": range(T), "title": "axes"},
+        ),
     }
 
 
 @pytest.mark.parametrize(
-    "name", ["strip.png", "s2s2.png", "inertia.png", "momentum.png", "energy.png", "loss.png", "horizon.png"]
+    "name",
+    ["strip.png", "s2s2.png", "inertia.png", "momentum.png", "energy.png", "loss.png", "horizon.png", "grid.png", "axes.png"],
 )
 def test_every_png_figure_is_written_whole_and_alone(tmp_path, rng, name):
     function, args, kwargs = _png_calls(rng)[name]
@@ -238,6 +245,10 @@ def test_loss_curves_refuse_records_without_losses(tmp_path):
          r"curves\['model'\]\[1\] .*got \(2,\)"),
         (lambda p: figures.save_horizon_curves(p, {"model": np.ones(3)}, scored_frames=[1, 2, 3]), r"curves\['model'\]"),
         (lambda p: figures.save_horizon_curves(p, {}, scored_frames=[1, 2, 3]), "curves"),
+        (lambda p: figures.save_image_grid(p, np.zeros((3, 4, 4)), columns=2), r"images must have shape"),
+        (lambda p: figures.save_image_grid(p, np.zeros((3, 4, 4, 3)), columns=2, labels=["a"]), "labels"),
+        (lambda p: figures.save_principal_axes(p, np.zeros((2, 4, 4, 3)), np.zeros((2, 2, 2)), frame_indices=[0, 1]),
+         r"learned_axes must have shape \(n, 3, 2\) with n=2"),
         (lambda p: figures.save_loss_curves(p.with_suffix(".nope"), [{"step": 0, "split": "train", "total": 1.0}]), "path"),
     ],
 )  # fmt: skip
@@ -261,3 +272,23 @@ def test_failed_write_keeps_the_old_figure_and_leaves_no_temporary(tmp_path, mon
         figures.save_momentum_trajectories(target, np.arange(3), *np.zeros((3, 3, 3)))
     assert target.read_bytes() == b"old figure"
     assert _names(tmp_path) == ["momentum.png"]
+
+
+def test_principal_axis_overlays_project_through_the_datasets_camera():
+    # J's smallest moment along body x, at the identity pose: that axis points to image
+    # right of the centre, the largest (z) at the camera, i.e. onto the centre itself.
+    import types
+
+    from so3jax import report
+
+    dataset = types.SimpleNamespace(metadata={"camera": {"position": [0.0, 0.0, 3.6], "fovy_degrees": 30.0}})
+    latent = {
+        "alignment": {"body_rotation": np.eye(3).tolist()},
+        "inertia": {"learned_inertia": np.diag([0.1, 0.4, 0.5]).tolist(), "true_inertia": np.diag([1.0, 4.0, 5.0]).tolist()},
+    }
+    learned, true = report._axis_overlays(dataset, np.eye(3)[None], np.eye(3)[None], latent, 28)
+    centre = 13.5
+    assert learned[0, 0, 0] > centre + 3 and abs(learned[0, 0, 1] - centre) < 1e-9  # x: right
+    assert learned[0, 1, 1] < centre - 3 and abs(learned[0, 1, 0] - centre) < 1e-9  # y: up (rows grow downward)
+    np.testing.assert_allclose(learned[0, 2], [centre, centre], atol=1e-9)  # z: toward the camera
+    np.testing.assert_allclose(np.abs(true - centre), np.abs(learned - centre), atol=1e-9)

@@ -1,0 +1,62 @@
+"""so3jax.pose_init: the physical projection of J, and a pose-first run end to end with its caches."""
+
+import json
+
+import flax.serialization
+import jax
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation as ScipyRotation
+
+from experiments.configs import test as test_config
+from so3jax import inertia, pose_init, pose_search, train
+
+TINY_POSE_INIT = dict(
+    enabled=True, search_trajectories=2, grid_size=256, num_neighbours=8, num_splats=16, search_rounds=2,
+    refine_steps=50, amortise_steps=4, amortise_batch=4,
+)  # fmt: skip
+
+
+def test_physical_inertia_keeps_a_physical_j_and_mends_a_degenerate_one():
+    axes = ScipyRotation.random(random_state=0).as_matrix()
+    physical = axes @ np.diag([0.2, 0.35, 0.45]) @ axes.T
+    np.testing.assert_allclose(pose_init.physical_inertia(physical), physical, atol=1e-12)
+    mended = pose_init.physical_inertia(axes @ np.diag([1e-4, 0.3, 0.7]) @ axes.T)
+    moments, mended_axes = np.linalg.eigh(mended)
+    assert np.isclose(moments.sum(), 1.0)
+    assert moments[0] > 0.015  # raised to about the floor, 2 % of the trace
+    assert moments[2] <= moments[0] + moments[1] + 1e-12  # triangle inequality
+    np.testing.assert_allclose(np.abs(mended_axes.T @ axes), np.eye(3), atol=1e-9)  # the same axes
+
+
+def test_a_pose_first_run_starts_from_its_stages_and_reuses_them_on_resume(tiny_dataset, tmp_path, monkeypatch):
+    config = test_config.get_config()
+    with config.unlocked():
+        config.dataset.path = str(tiny_dataset)
+        config.model.time_unit = "frames"
+        config.training.num_steps = 4
+        config.pose_init.update(TINY_POSE_INIT)
+    workdir = tmp_path / "run"
+    train.train_and_evaluate(config, workdir)
+    cache = workdir / train.POSE_INIT_DIR
+    report = json.loads((cache / "report.json").read_text())
+    assert set(report) == {"search", "refine", "label", "amortise"}
+    assert report["label"]["trajectories"] == 7  # every training trajectory of the 10 (test 0.2, val 0.1)
+    with np.load(cache / "label.npz") as labels:
+        rotations = labels["rotations"]
+    assert rotations.shape == (7, 12, 3, 3)
+    np.testing.assert_allclose(
+        np.swapaxes(rotations, -1, -2) @ rotations, np.broadcast_to(np.eye(3), rotations.shape), atol=1e-4
+    )
+    # The model starts from the fitted J, made physical and scaled to unit trace.
+    with np.load(cache / "refine.npz") as refined:
+        expected = pose_init.physical_inertia(refined["inertia"])
+    stored = flax.serialization.msgpack_restore((cache / "amortised.msgpack").read_bytes())
+    start = np.asarray(inertia.spd_from_params(stored["params"]["inertia"]))
+    np.testing.assert_allclose(start, expected, atol=1e-5)
+    # A rerun resumes its checkpoints and runs no stage again (the search would raise).
+    monkeypatch.setattr(pose_search, "discover_poses", lambda *a, **k: pytest.fail("the search ran again"))
+    with config.unlocked():
+        config.training.num_steps = 6
+    state = train.train_and_evaluate(config, workdir)
+    assert int(jax.device_get(state.step)) == 6
