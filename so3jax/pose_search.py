@@ -357,6 +357,6 @@ def refine_trajectories(
         body=jax.tree.map(np.asarray, body),
         params=params,
         inertia=np.asarray(trajectory_fit.inertia_of(params), np.float64),
-        rotations=np.asarray(rollouts(params)),
+        rotations=np.asarray(jax.jit(rollouts)(params)),
         fit_mse=float(value),
     )

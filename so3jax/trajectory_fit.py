@@ -197,11 +197,16 @@ def fit_trajectories(
     for window in tqdm(windows, desc="trajectory fit", unit="stage", disable=not show_progress):
         params, _ = run(params, jnp.asarray(window))
     inertia_tensor = inertia_of(params)
-    fitted = jax.vmap(lambda r, d, w: rollout_rotations(r, d, w, inertia_tensor, num_frames))(
-        observed[:, 0], params.delta, params.omega
-    )
-    rates = so3.log(jnp.swapaxes(fitted[:, :-1], -1, -2) @ fitted[:, 1:])
-    residual = so3.rotation_angle(jnp.swapaxes(fitted, -1, -2) @ observed)
+
+    @jax.jit
+    def summarise(params):
+        fitted = jax.vmap(lambda r, d, w: rollout_rotations(r, d, w, inertia_of(params), num_frames))(
+            observed[:, 0], params.delta, params.omega
+        )
+        rates = so3.log(jnp.swapaxes(fitted[:, :-1], -1, -2) @ fitted[:, 1:])
+        return fitted, rates, so3.rotation_angle(jnp.swapaxes(fitted, -1, -2) @ observed)
+
+    fitted, rates, residual = summarise(params)
     return TrajectoryFit(
         params=params,
         inertia=np.asarray(inertia_tensor, np.float64),
