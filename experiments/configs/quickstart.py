@@ -1,43 +1,30 @@
-"""A CPU-sized run that shows the autoencoder learning: what `make run` does.
+"""A CPU-sized pose-first run: what `make run` does.
 
     python -m experiments.run --config=experiments/configs/quickstart.py --workdir=runs/quickstart
     python -m experiments.evaluate --workdir=runs/quickstart
 
-Generates 200 uniform-prism trajectories x 100 frames (a few seconds), then trains
-QUICKSTART_STEPS steps at batch 32 on 2 CPU cores (8-10 minutes) and prints the
-reconstruction MSE of the val and test trajectories next to the mean-image MSE; `make
-run` then evaluates the 30-step rollouts and writes the figures.
-Measured (2026-12-14, BUILD_NOTES.md): test reconstruction MSE 0.031 against 0.060 for
-the mean training image; 30-step rollout MSE x 1e3 60.8 against 81.7 for repeating the
-last frame; the encoded latent turns 0.075 rad a frame (truth 0.069); the inertia has
-barely left its isotropic start. Departures from the paper's recipe,
-each chosen because it made the first minutes of learning visible on a CPU (see
-BUILD_NOTES.md, "Model and training"): the faster "upsample" decoder, time measured in
-frames (so pi and the energy are O(0.1-1), not O(100-1e4), and do not swamp the image
-terms), an autoencoder-only warm-up with a linear ramp of the other terms after it, and
-windows of 5 frames.
+The method of pose.py (so3jax/pose_init.py) on a smaller uniform-prism dataset: 200
+trajectories x 100 frames (a few seconds to generate); the pose search on 10 training
+trajectories, every training trajectory labelled, the paper's encoder and decoder
+amortised on them for QUICKSTART_AMORTISE_STEPS steps, then QUICKSTART_STEPS steps of the
+paper's five losses at batch 32 x 10 frames. `make run` then evaluates the 30-step
+rollouts and writes the figures (figures/prediction_strip.png: truth above prediction;
+figures/splat_body.png: the body the search found). Time and figures on 2 CPU cores:
+README.md, "Quick start".
 """
 
-from experiments.configs import default
+from experiments.configs import pose
 
-QUICKSTART_STEPS = 1000
+QUICKSTART_STEPS = 300
+QUICKSTART_AMORTISE_STEPS = 1500
 
 
 def get_config():
     """Returns the quickstart config."""
-    config = default.get_config()
-    generation = config.dataset.generation
-    generation.preset = "uniform_prism"
-    generation.num_trajectories = 200
-    config.model.decoder_kind = "upsample"
-    config.model.time_unit = "frames"
-    config.recipe.ae_warmup_steps = 500
-    config.recipe.dynamics_ramp_steps = 500
-    config.training.batch_size = 32
-    config.training.seq_len = 5
+    config = pose.get_config("uniform_prism")
+    config.dataset.generation.num_trajectories = 200
+    config.pose_init.amortise_steps = QUICKSTART_AMORTISE_STEPS
     config.training.num_steps = QUICKSTART_STEPS
-    config.training.log_every = 50
-    config.training.eval_every = 250
-    config.training.checkpoint_every = 250
-    config.training.val_windows = 256
+    config.training.eval_every = 100
+    config.training.checkpoint_every = 100
     return config
