@@ -20,7 +20,7 @@ import os
 import pathlib
 
 # XLA reads its flags once, when jax is first imported. YNN fusion of dots made the CPU
-# train step 1.22-1.25x faster (BUILD_NOTES.md, "Model and training: speed"); it is a
+# train step 1.22-1.25x faster (BUILD_NOTES.md, "Speed"); it is a
 # CPU-backend flag and an experimental one, so SO3JAX_NO_YNN=1 leaves it out.
 if not os.environ.get("SO3JAX_NO_YNN") and "ynn_fusion_type" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type=dot").strip()
@@ -58,6 +58,14 @@ def main(argv):
         jax.distributed.initialize(**kwargs)
     print(f"process {jax.process_index()} of {jax.process_count()}; devices: {jax.devices()}")
     workdir = pathlib.Path(_WORKDIR.value)
+    stored_config = workdir / "config.json"
+    if stored_config.is_file():  # resuming: a run trained with a removed option cannot go on
+        from so3jax.report import drop_removed_options
+
+        try:
+            drop_removed_options(json.loads(stored_config.read_text()), stored_config)
+        except ValueError as error:
+            raise app.UsageError(str(error)) from None
     workdir.mkdir(parents=True, exist_ok=True)
     try:
         dataset_dir = ensure_dataset(config, show_progress=jax.process_index() == 0)

@@ -46,9 +46,6 @@ from so3jax.networks import Decoder, DecoderKind, Encoder
 Variables = dict[str, Any]
 Windows = Float[Array, "batch tau height width 3"]
 
-# Keeps the relative latent terms finite for an exactly static latent (`loss_terms`).
-RELATIVE_EPS = 1e-12
-
 # The parameter subtree that holds each dynamics model (the optimiser's "dynamics" group).
 DYNAMICS_PARAMS = {"lie_poisson": "inertia", "lstm": "lstm", "neural_ode": "neural_ode"}
 
@@ -59,8 +56,8 @@ class ModelSpec:
 
     Attributes:
       image_size: side of the square frames.
-      decoder_kind: ``"mirror"`` (the paper's shapes), ``"upsample"`` or ``"ray"`` (a
-        per-pixel MLP on body-frame rays, `so3jax.networks`).
+      decoder_kind: ``"mirror"`` (the paper's shapes) or ``"ray"`` (a per-pixel MLP on
+        body-frame rays, `so3jax.networks`).
       frame_dt: time between frames in the model's time unit (``1e-3`` in seconds as the
         paper, or ``1.0`` when time is measured in frames).
       solver: ``so3jax.dynamics.rollout`` solver.
@@ -74,12 +71,6 @@ class ModelSpec:
       ray_decoder_width: hidden units a layer of the ray decoder.
       ray_decoder_depth: hidden layers of the ray decoder.
       ray_decoder_octaves: Fourier-feature octaves of the ray decoder's inputs (0: none).
-      predictions_train_decoder: the paper's single decoder call, in which ``L_dyn`` also
-        trains the decoder on the predicted rotations. False decodes the predictions in a
-        second call through a constant (stop-gradient) copy of the decoder with its own
-        batch statistics: ``L_dyn`` then trains the encoder and the dynamics only, and
-        ``L_ae`` no longer depends on the predictions through batch norm. Not the paper's;
-        not with the leaky decoder, whose unpooling needs the single call.
     """
 
     image_size: int = 28
@@ -95,16 +86,10 @@ class ModelSpec:
     ray_decoder_width: int = 64
     ray_decoder_depth: int = 3
     ray_decoder_octaves: int = 0
-    predictions_train_decoder: bool = True
 
     def __post_init__(self):
         if self.dynamics not in DYNAMICS_PARAMS:
             raise ValueError(f"dynamics must be one of {sorted(DYNAMICS_PARAMS)}, got {self.dynamics!r}")
-        if self.unpool_with_ground_truth_indices and not self.predictions_train_decoder:
-            raise ValueError(
-                "unpool_with_ground_truth_indices needs predictions_train_decoder=True (one decoder call unpools "
-                "reconstructions and predictions alike)"
-            )
         if self.unpool_with_ground_truth_indices and self.decoder_kind != "mirror":
             raise ValueError(
                 "unpool_with_ground_truth_indices needs decoder_kind='mirror' (it unpools the encoder's pools), "
@@ -338,25 +323,18 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
         predicted = jnp.concatenate([encoded[:, :1], baselines.rotation_from_latent(free)], axis=1)
         fields = dict(predicted_latents=free)
     encoded_flat, predicted_flat = encoded.reshape(-1, 3, 3), predicted[:, 1:].reshape(-1, 3, 3)
-    if spec.predictions_train_decoder:
-        # One decoder call for reconstructions and predictions: one set of batch statistics.
-        decode_masks = None
-        if masks is not None:
-            # The leak: predicted frame t is unpooled with the indices of ground-truth frame t.
-            def with_predicted_steps(mask):
-                steps = mask.reshape(batch, tau, *mask.shape[1:])[:, 1:].reshape(-1, *mask.shape[1:])
-                return jnp.concatenate([mask, steps], axis=0)
+    # One decoder call for reconstructions and predictions: one set of batch statistics.
+    decode_masks = None
+    if masks is not None:
+        # The leak: predicted frame t is unpooled with the indices of ground-truth frame t.
+        def with_predicted_steps(mask):
+            steps = mask.reshape(batch, tau, *mask.shape[1:])[:, 1:].reshape(-1, *mask.shape[1:])
+            return jnp.concatenate([mask, steps], axis=0)
 
-            decode_masks = jax.tree.map(with_predicted_steps, masks)
-        to_decode = jnp.concatenate([encoded_flat, predicted_flat], axis=0)
-        decoded, decoder_stats = decode(spec, variables, to_decode, train=train, pool_masks=decode_masks)
-        reconstructions, predictions = decoded[: batch * tau], decoded[batch * tau :]
-    else:
-        # Two calls: the reconstructions train the decoder (and its statistics); the
-        # predictions pass through a constant copy of it, in their own batch norm.
-        reconstructions, decoder_stats = decode(spec, variables, encoded_flat, train=train)
-        frozen = {**variables, "params": {**params, "decoder": jax.lax.stop_gradient(params["decoder"])}}
-        predictions, _ = decode(spec, frozen, predicted_flat, train=train)
+        decode_masks = jax.tree.map(with_predicted_steps, masks)
+    to_decode = jnp.concatenate([encoded_flat, predicted_flat], axis=0)
+    decoded, decoder_stats = decode(spec, variables, to_decode, train=train, pool_masks=decode_masks)
+    reconstructions, predictions = decoded[: batch * tau], decoded[batch * tau :]
     prediction = WindowPrediction(
         encoded_rotations=encoded,
         reconstructions=reconstructions.reshape(windows.shape),
@@ -367,32 +345,12 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
     return prediction, {"encoder": encoder_stats, "decoder": decoder_stats}
 
 
-def loss_terms(
-    windows: Windows,
-    prediction: WindowPrediction,
-    *,
-    detach_latent_targets: bool = False,
-    relative_latent_terms: bool = False,
-) -> dict[str, jax.Array]:
+def loss_terms(windows: Windows, prediction: WindowPrediction) -> dict[str, jax.Array]:
     """Every loss term of a forward pass, unweighted.
 
     Args:
       windows: the ``(B, tau, H, W, 3)`` frames the prediction was made from.
       prediction: the forward pass.
-      detach_latent_targets: the latent terms' encoded side (``R_enc_t``, ``Omega`` of
-        the encodings, a baseline's encoded latents) is a constant target
-        (`jax.lax.stop_gradient`): the latent terms then train the dynamics and, through
-        the rollout's start, the first two encodings, but cannot pull every encoding
-        toward a static latent, which zeroes all three terms at once (BUILD_NOTES.md,
-        issue 5). The values are unchanged; ``J`` keeps its gradient. Not the paper's.
-      relative_latent_terms: divide each of the model's three latent terms by the same
-        term of a trivial prediction made from the encodings of the batch: ``L_latent_R``
-        by that of predicting ``R_enc_0`` at every step (a static latent),
-        ``L_latent_pi`` by the mean ``|Pi_enc|^2`` (predicting zero momentum) and
-        ``L_energy`` by the squared mean energy (so it is the squared relative spread).
-        Each ratio is unchanged when the encoded motion is slowed uniformly, or ``J``
-        is scaled, so none of them rewards a static latent or a vanishing ``J`` as the
-        absolute terms do. Not the paper's.
 
     Returns:
       ``{"ae", "dyn", "latent_rotation", "latent_momentum", "energy", "latent_vector"}``
@@ -409,24 +367,16 @@ def loss_terms(
         "energy": zero,
         "latent_vector": zero,
     }
-    target = jax.lax.stop_gradient if detach_latent_targets else (lambda x: x)
-    encoded_rotations = target(prediction.encoded_rotations)
+    encoded_rotations = prediction.encoded_rotations
     if prediction.predicted_latents is not None:
         encoded_latents = baselines.latent_from_rotation(encoded_rotations[:, 1:])
         terms["latent_vector"] = latent_vector_loss(encoded_latents, prediction.predicted_latents)
         return terms
     terms["latent_rotation"] = latent_rotation_loss(encoded_rotations[:, 1:], prediction.predicted_rotations[:, 1:])
-    encoded_momenta = target(prediction.encoded_rates) @ prediction.inertia_tensor.T  # J keeps its gradient
+    encoded_momenta = prediction.encoded_momenta
     # Encoded momenta exist for t = 0 .. tau-2; t = 0 is the rollout's own start.
     terms["latent_momentum"] = latent_momentum_loss(encoded_momenta[:, 1:], prediction.predicted_momenta[:, 1:-1])
     terms["energy"] = energy_loss(encoded_momenta, prediction.inverse_inertia)
-    if relative_latent_terms:
-        rotations, momenta = prediction.encoded_rotations, prediction.encoded_momenta
-        static = jnp.broadcast_to(rotations[:, :1], rotations[:, 1:].shape)
-        mean_energy = jnp.mean(dynamics.energy(momenta, prediction.inverse_inertia))
-        terms["latent_rotation"] /= latent_rotation_loss(rotations[:, 1:], static) + RELATIVE_EPS
-        terms["latent_momentum"] /= jnp.mean(jnp.sum(momenta[:, 1:] ** 2, axis=-1)) + RELATIVE_EPS
-        terms["energy"] /= mean_energy**2 + RELATIVE_EPS
     return terms
 
 

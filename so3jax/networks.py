@@ -15,10 +15,9 @@ return_pool_masks=True)`` returns the one-hot argmax masks of its two max-pools 
 
 Shapes at 28 x 28 (valid 3x3 convolutions): 28 -> 26 -> 24 -> pool 12 -> 10 -> 8 -> pool 4,
 flatten 32 * 4 * 4 = 512. Any ``H = W`` with ``H % 4 == 0`` works (32 -> 5 x 5, 64 -> 13 x 13);
-the "mirror" decoder inverts those shapes exactly, the "upsample" decoder starts at
-``H / 4`` and uses SAME convolutions (faster on CPU, see BUILD_NOTES.md).
+the "mirror" decoder inverts those shapes exactly.
 
-The "ray" decoder (not the paper's; an option for issue 5) is a per-pixel MLP on the
+The "ray" decoder (not the paper's; an option for learning on a CPU budget) is a per-pixel MLP on the
 pixel's viewing ray written in the body frame (`body_frame_rays`): the same network,
 applied at every pixel, maps the ray's point ``R^T (x, y, 0)`` and the view axis
 ``R^T e_z`` to a colour. A fixed camera and light seeing a rigid body make every pixel
@@ -42,7 +41,7 @@ from so3jax.layers import Conv3x3, ConvImpl, MaxPool2x2, PoolImpl, max_pool_argm
 Images = Float[Array, "batch height width 3"]
 Latents = Float[Array, "batch 6"]
 
-DecoderKind = Literal["mirror", "upsample", "ray"]
+DecoderKind = Literal["mirror", "ray"]
 DECODER_KINDS = get_args(DecoderKind)
 
 
@@ -246,8 +245,7 @@ class Decoder(nn.Module):
       image_size: side of the output image.
       kind: ``"mirror"`` inverts the encoder's shapes (nearest upsampling in place of
         max-unpooling, stride-1 transposed convolutions as full-padding convolutions);
-        ``"upsample"`` starts at ``image_size / 4`` with SAME convolutions; ``"ray"`` is
-        the per-pixel MLP on body-frame rays (module docstring).
+        ``"ray"`` is the per-pixel MLP on body-frame rays (module docstring).
       conv_impl: how the 3x3 convolutions are computed, as in `Encoder`.
       chunk_size: as in `Encoder` (the mirror and ray decoders' per-example blocks).
       ray_width: hidden units of each layer of the ray decoder.
@@ -286,9 +284,6 @@ class Decoder(nn.Module):
             )
             return nn.sigmoid(_per_example(_RayBlock, latents, self.chunk_size, "rays", **fields))
 
-        def conv(features, padding):
-            return Conv3x3(features, padding, impl=self.conv_impl)
-
         x = nn.elu(nn.Dense(84)(latents))
         x = nn.elu(_batch_norm(train)(nn.Dense(120)(x)))
         if self.kind == "mirror":
@@ -302,17 +297,6 @@ class Decoder(nn.Module):
             x = _batch_norm(train)(x)
             inputs = x if pool_masks is None else (x, pool_masks[0])
             x = _per_example(_MirrorDecoderBlock, inputs, self.chunk_size, "block_1", features=(16, 3), **block)
-        elif self.kind == "upsample":
-            side = self.image_size // 4
-            if side * 4 != self.image_size:
-                raise ValueError(f"the upsample decoder needs image_size % 4 == 0, got {self.image_size}")
-            x = nn.Dense(32 * side * side)(x).reshape(-1, side, side, 32)
-            x = _batch_norm(train)(x)
-            x = nn.elu(conv(32, "SAME")(x))
-            x = nn.elu(conv(32, "SAME")(_upsample_nearest_2x(x)))
-            x = _batch_norm(train)(x)
-            x = nn.elu(conv(16, "SAME")(_upsample_nearest_2x(x)))
-            x = conv(3, "SAME")(nn.elu(conv(16, "SAME")(x)))
         else:
             raise ValueError(f"decoder kind must be one of {DECODER_KINDS}, got {self.kind!r}")
         return nn.sigmoid(x)

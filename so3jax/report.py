@@ -16,6 +16,7 @@ into the true body frame with the alignment's ``B``.
 """
 
 import json
+import logging
 import os
 import pathlib
 import tempfile
@@ -34,6 +35,13 @@ FIGURES_DIR = "figures"
 STRIP_TRAJECTORIES = 4
 STRIP_EVERY = 3  # every third scored frame in the image strip
 
+# Options older runs may have written to config.json, with the value that changed nothing.
+REMOVED_OPTIONS = {
+    "recipe.detach_latent_targets": False,
+    "recipe.relative_latent_terms": False,
+    "model.predictions_train_decoder": True,
+}
+
 # The rows of the per-step figure, the method first (so3jax.evaluate.SplitEvaluation).
 ROW_LABELS = {
     "prediction": "prediction (this run)",
@@ -41,6 +49,42 @@ ROW_LABELS = {
     "mean_training_image": "mean training image",
     "autoencoder": "autoencoder D(E(I_t)) (floor)",
 }
+
+
+def drop_removed_options(stored: dict, path: pathlib.Path) -> dict:
+    """``stored`` without the `REMOVED_OPTIONS` an older run's config.json may hold.
+
+    A removed option at its old default changed nothing, so it is dropped with a logged
+    note; at any other value the run was trained by code that no longer exists, and its
+    figures could not be told apart from the paper's recipe, so it is refused.
+
+    Args:
+      stored: the parsed config.json.
+      path: its path, for the messages.
+
+    Returns:
+      A copy of ``stored`` without the removed fields.
+
+    Raises:
+      ValueError: a removed option is set to other than its old default.
+    """
+    stored = json.loads(json.dumps(stored))
+    dropped = []
+    for name, old_default in REMOVED_OPTIONS.items():
+        section, field = name.split(".")
+        if field not in stored.get(section, {}):
+            continue
+        value = stored[section].pop(field)
+        if value != old_default:
+            raise ValueError(
+                f"{path}: {name}={value!r} is an option that was removed (it lost on validation; its figures are in "
+                f'BUILD_NOTES.md, "Learning"), so this version cannot evaluate or resume the run; use the version '
+                f"that trained it"
+            )
+        dropped.append(name)
+    if dropped:
+        logging.warning("%s: ignoring removed option(s) at their old defaults: %s", path, ", ".join(dropped))
+    return stored
 
 
 def load_config(workdir: pathlib.Path, defaults: ml_collections.ConfigDict | None = None) -> ml_collections.ConfigDict:
@@ -52,12 +96,16 @@ def load_config(workdir: pathlib.Path, defaults: ml_collections.ConfigDict | Non
         what an older run's config.json lacks; stored values always win.
 
     Returns:
-      The config.
+      The config, without removed options (`drop_removed_options`).
+
+    Raises:
+      FileNotFoundError: no config.json.
+      ValueError: it sets a removed option.
     """
     path = workdir / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: is {workdir} a workdir written by experiments.run?")
-    stored = json.loads(path.read_text())
+    stored = drop_removed_options(json.loads(path.read_text()), path)
     if defaults is None:
         return ml_collections.ConfigDict(stored)
     config = ml_collections.ConfigDict(defaults.to_dict())
@@ -254,11 +302,17 @@ PAPER_LATENT_WEIGHTS = {"latent_rotation": 1.0, "latent_momentum": 1.0, "energy"
 
 
 def method_label(spec: model.ModelSpec, config) -> str:
-    """A table row's name: the dynamics, the ablation, the departures from the paper studied in issue 5, the leak.
+    """A table row's name: the dynamics, the ablation, the departures from the paper, the leak.
 
     The departures named: a decoder other than the mirror, latent-term weights other than
-    the paper's, detached or relative latent terms, a window-length curriculum, and a
-    decoder that L_dyn does not train.
+    the paper's, and a window-length curriculum.
+
+    Args:
+      spec: the run's model spec.
+      config: the run's config.
+
+    Returns:
+      The label.
     """
     label = {"lie_poisson": "Ours (Lie-Poisson)", "lstm": "LSTM baseline", "neural_ode": "Neural ODE baseline"}[
         spec.dynamics
@@ -272,12 +326,6 @@ def method_label(spec: model.ModelSpec, config) -> str:
         weights = {name: float(config.loss_weights[name]) for name in PAPER_LATENT_WEIGHTS}
         if weights != PAPER_LATENT_WEIGHTS:
             variants.append("latent weights " + "/".join(f"{weights[name]:g}" for name in PAPER_LATENT_WEIGHTS))
-    if config.recipe.get("detach_latent_targets", False):
-        variants.append("detached latent targets")
-    if config.recipe.get("relative_latent_terms", False):
-        variants.append("relative latent terms")
-    if not spec.predictions_train_decoder:
-        variants.append("L_dyn does not train the decoder")
     if config.recipe.get("seq_len_curriculum", ""):
         variants.append(f"window curriculum {config.recipe.seq_len_curriculum}")
     if variants:

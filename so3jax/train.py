@@ -117,11 +117,6 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             "config.model.unpool_with_ground_truth_indices needs config.model.decoder_kind='mirror', "
             f"got {config.model.decoder_kind!r}"
         )
-    if config.model.unpool_with_ground_truth_indices and not config.model.predictions_train_decoder:
-        raise ValueError(
-            "config.model.unpool_with_ground_truth_indices needs config.model.predictions_train_decoder=True "
-            "(one decoder call unpools reconstructions and predictions alike)"
-        )
     fractions = (config.dataset.test_fraction, config.dataset.val_fraction)
     if not (0 <= fractions[0] < 1 and 0 <= fractions[1] < 1 and sum(fractions) < 1):
         raise ValueError(
@@ -153,7 +148,6 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         ray_decoder_width=int(config.model.ray_decoder_width),
         ray_decoder_depth=int(config.model.ray_decoder_depth),
         ray_decoder_octaves=int(config.model.ray_decoder_octaves),
-        predictions_train_decoder=bool(config.model.predictions_train_decoder),
     )
 
 
@@ -168,8 +162,6 @@ def recipe_from_config(config: ml_collections.ConfigDict, total_steps: int) -> t
         lr_schedule=config.optimizer.lr_schedule,
         lr_warmup_steps=int(config.optimizer.lr_warmup_steps),
         total_steps=total_steps,
-        detach_latent_targets=bool(config.recipe.detach_latent_targets),
-        relative_latent_terms=bool(config.recipe.relative_latent_terms),
     )
 
 

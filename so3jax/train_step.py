@@ -40,8 +40,6 @@ class Recipe:
       lr_schedule: ``"constant"`` or ``"cosine"`` (to 0 at ``total_steps``).
       lr_warmup_steps: linear learning-rate warm-up steps.
       total_steps: length of the run (for the cosine schedule).
-      detach_latent_targets: `so3jax.model.loss_terms`'s option (not the paper's).
-      relative_latent_terms: `so3jax.model.loss_terms`'s option (not the paper's).
     """
 
     weights: LossWeights = LossWeights()
@@ -52,12 +50,6 @@ class Recipe:
     lr_schedule: str = "constant"
     lr_warmup_steps: int = 0
     total_steps: int = 1
-    detach_latent_targets: bool = False
-    relative_latent_terms: bool = False
-
-    def loss_options(self) -> dict:
-        """The keyword options of `so3jax.model.loss_terms`."""
-        return dict(detach_latent_targets=self.detach_latent_targets, relative_latent_terms=self.relative_latent_terms)
 
 
 @flax.struct.dataclass
@@ -174,7 +166,7 @@ def make_train_step(spec: model.ModelSpec, optimizer: optax.GradientTransformati
     def loss_fn(params, batch_stats, windows, weights):
         variables = {"params": params, "batch_stats": batch_stats}
         prediction, new_stats = model.predict_windows(spec, variables, windows, train=True)
-        terms = model.loss_terms(windows, prediction, **recipe.loss_options())
+        terms = model.loss_terms(windows, prediction)
         return model.total_loss(terms, weights), (terms, new_stats, prediction)
 
     def train_step(state: TrainState, batch: jax.Array, key: jax.Array) -> tuple[TrainState, dict]:
@@ -220,7 +212,7 @@ def make_eval_step(spec: model.ModelSpec, recipe: Recipe):
     def eval_step(state: TrainState, batch: jax.Array) -> dict:
         variables = {"params": state.params, "batch_stats": state.batch_stats}
         prediction, _ = model.predict_windows(spec, variables, batch, train=False)
-        terms = model.loss_terms(batch, prediction, **recipe.loss_options())
+        terms = model.loss_terms(batch, prediction)
         return {"total": model.total_loss(terms, recipe.weights), **terms}
 
     return eval_step

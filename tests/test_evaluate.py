@@ -321,9 +321,50 @@ def test_a_run_s_label_names_each_departure_from_the_paper():
     assert report.method_label(model.ModelSpec(), config) == "Ours (Lie-Poisson)"
     config.model.decoder_kind = "ray"
     config.loss_weights.energy = 0.0
-    config.recipe.detach_latent_targets = True
     config.recipe.seq_len_curriculum = "0:5,100:10"
     label = report.method_label(model.ModelSpec(decoder_kind="ray"), config)
-    assert label == (
-        "Ours (Lie-Poisson) (ray decoder, latent weights 1/1/0, detached latent targets, window curriculum 0:5,100:10)"
+    assert label == "Ours (Lie-Poisson) (ray decoder, latent weights 1/1/0, window curriculum 0:5,100:10)"
+
+
+def _old_workdir(tmp_path, **removed):
+    # An older run's config.json: today's fields plus options that have since been removed.
+    from experiments.configs import test as test_config
+
+    stored = json.loads(test_config.get_config().to_json_best_effort())
+    for name, value in removed.items():
+        section, field = name.split(".")
+        stored[section][field] = value
+    (tmp_path / "config.json").write_text(json.dumps(stored))
+    return tmp_path
+
+
+def test_removed_options_at_their_old_defaults_are_dropped_with_a_note(tmp_path, caplog):
+    workdir = _old_workdir(tmp_path, **report.REMOVED_OPTIONS)
+    with caplog.at_level("WARNING"):
+        config = report.load_config(workdir)
+    for name in report.REMOVED_OPTIONS:
+        section, field = name.split(".")
+        assert field not in config[section], name
+        assert name in caplog.text
+    assert "ignoring removed option" in caplog.text
+    assert config.training.num_steps == json.loads((workdir / "config.json").read_text())["training"]["num_steps"]
+
+
+@pytest.mark.parametrize("name", sorted(report.REMOVED_OPTIONS))
+def test_a_run_trained_with_a_removed_option_is_refused_by_name(tmp_path, name):
+    workdir = _old_workdir(tmp_path, **{name: not report.REMOVED_OPTIONS[name]})
+    with pytest.raises(ValueError, match=f"config.json: {name}=.* removed"):
+        report.load_config(workdir)
+
+
+@pytest.mark.parametrize("command", ["evaluate", "run"])
+def test_evaluating_or_resuming_such_a_run_exits_with_the_message_and_no_traceback(tmp_path, command):
+    workdir = _old_workdir(tmp_path, **{"recipe.relative_latent_terms": True})
+    arguments = [f"--workdir={workdir}"] + (["--config=experiments/configs/test.py"] if command == "run" else [])
+    result = subprocess.run(
+        [sys.executable, "-m", f"experiments.{command}", *arguments], cwd=REPO, capture_output=True, text=True
     )
+    assert result.returncode != 0
+    assert "recipe.relative_latent_terms=True is an option that was removed" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert sorted(path.name for path in workdir.iterdir()) == ["config.json"]  # nothing was started

@@ -9,9 +9,7 @@ from scipy.spatial.transform import Rotation as ScipyRotation
 from so3jax import dynamics, inertia, losses, model, networks, so3
 
 
-@pytest.mark.parametrize(
-    ("image_size", "kind"), [(28, "mirror"), (28, "upsample"), (28, "ray"), (32, "mirror"), (64, "upsample")]
-)
+@pytest.mark.parametrize(("image_size", "kind"), [(28, "mirror"), (28, "ray"), (32, "mirror"), (64, "mirror")])
 def test_forward_shapes_and_ranges(image_size, kind):
     spec = model.ModelSpec(image_size=image_size, decoder_kind=kind)
     variables = model.init_variables(spec, key=jax.random.key(0))
@@ -208,9 +206,7 @@ def test_the_leaky_decoder_sees_the_ground_truth_of_the_frame_it_predicts():
 def test_the_leaky_decoder_is_an_explicit_mirror_only_opt_in():
     assert model.ModelSpec().unpool_with_ground_truth_indices is False
     with pytest.raises(ValueError, match="needs decoder_kind='mirror'"):
-        model.ModelSpec(decoder_kind="upsample", unpool_with_ground_truth_indices=True)
-    with pytest.raises(ValueError, match="needs predictions_train_decoder=True"):
-        model.ModelSpec(unpool_with_ground_truth_indices=True, predictions_train_decoder=False)
+        model.ModelSpec(decoder_kind="ray", unpool_with_ground_truth_indices=True)
     with pytest.raises(ValueError, match="dynamics must be one of"):
         model.ModelSpec(dynamics="gru")
 
@@ -244,101 +240,3 @@ def test_baselines_use_the_latent_mse_and_the_model_its_three_latent_terms(dynam
     assert terms[dynamics]["latent_rotation"] == terms[dynamics]["latent_momentum"] == terms[dynamics]["energy"] == 0.0
     # Hand value of the baseline's latent term: MSE of the 6-vectors.
     assert float(losses.latent_vector_loss(jnp.ones((2, 6)), jnp.zeros((2, 6)))) == pytest.approx(1.0)
-
-
-def test_detached_latent_targets_keep_the_values_and_stop_only_the_encoded_sides_gradient(x64):
-    images = jnp.zeros((1, 5, 2, 2, 3))
-    base = _window_prediction(1.0, 1.0, 1.0)
-    rates = jnp.asarray(np.random.default_rng(3).normal(size=(1, 4, 3)))
-    inertia_tensor = jnp.linalg.inv(base.inverse_inertia)
-
-    def terms(encoded_rotations, encoded_rates, inertia_tensor, detach):
-        prediction = base._replace(
-            encoded_rotations=encoded_rotations, encoded_rates=encoded_rates, inertia_tensor=inertia_tensor,
-            inverse_inertia=jnp.linalg.inv(inertia_tensor),
-        )  # fmt: skip
-        return model.loss_terms(images, prediction, detach_latent_targets=detach)
-
-    arguments = (base.encoded_rotations, rates, inertia_tensor)
-    paper, detached = terms(*arguments, False), terms(*arguments, True)
-    for name in paper:
-        np.testing.assert_allclose(detached[name], paper[name], rtol=1e-12)
-
-    def gradients(name, detach):
-        return jax.grad(lambda *a: terms(*a, detach)[name], argnums=(0, 1, 2))(*arguments)
-
-    for name in ("latent_rotation", "latent_momentum", "energy"):
-        to_rotations, to_rates, to_inertia = gradients(name, True)
-        # Detached: no gradient reaches the encodings; J keeps its gradient.
-        assert float(jnp.abs(to_rotations).max()) == 0.0 and float(jnp.abs(to_rates).max()) == 0.0, name
-        if name != "latent_rotation":
-            assert float(jnp.abs(to_inertia).max()) > 0, name
-        paper_rotations, paper_rates, _ = gradients(name, False)
-        assert float(jnp.abs(paper_rotations).max() + jnp.abs(paper_rates).max()) > 0, name
-
-
-def _window_prediction(rate_scale, momentum_scale, inertia_scale):
-    # Encoded: a constant-rate rotation; predicted: a slightly different rate; momenta
-    # and J scaled as asked. Images are zero (ae and dyn do not matter here).
-    rng = np.random.default_rng(7)
-    axis_enc, axis_pred = rng.normal(size=(2, 3))
-    steps = np.arange(5)[:, None]
-    encoded = ScipyRotation.from_rotvec(rate_scale * 0.05 * steps * axis_enc).as_matrix()
-    predicted = ScipyRotation.from_rotvec(rate_scale * 0.05 * steps * (axis_enc + 0.1 * axis_pred)).as_matrix()
-    momenta = momentum_scale * rng.normal(size=(1, 5, 3))
-    images = jnp.zeros((1, 5, 2, 2, 3))
-    inverse_inertia = jnp.diag(jnp.array([1.0, 2.0, 3.0])) / inertia_scale
-    return model.WindowPrediction(
-        encoded_rotations=jnp.asarray(encoded[None]), reconstructions=images,
-        predicted_rotations=jnp.asarray(predicted[None]), predictions=images[:, 1:],
-        predicted_momenta=jnp.asarray(momenta * 1.1), inverse_inertia=inverse_inertia,
-        encoded_rates=jnp.asarray(momenta[:, :4]) @ inverse_inertia.T, inertia_tensor=jnp.linalg.inv(inverse_inertia),
-    )  # fmt: skip
-
-
-def test_relative_latent_terms_do_not_reward_a_slower_latent_or_a_smaller_inertia(x64):
-    images = jnp.zeros((1, 5, 2, 2, 3))
-
-    def terms(*scales, relative):
-        return model.loss_terms(images, _window_prediction(*scales), relative_latent_terms=relative)
-
-    base = terms(1.0, 1.0, 1.0, relative=True)
-    slow = terms(0.5, 0.5, 1.0, relative=True)  # the encoded motion at half speed
-    small_j = terms(1.0, 0.1, 0.1, relative=True)  # J and Pi scaled by 0.1
-    absolute = terms(1.0, 1.0, 1.0, relative=False)
-    absolute_slow = terms(0.5, 0.5, 1.0, relative=False)
-    for name in ("latent_rotation", "latent_momentum", "energy"):
-        # The absolute terms fall about 4-fold at half speed; the relative ones do not move.
-        assert float(absolute_slow[name]) < 0.3 * float(absolute[name]), name
-        np.testing.assert_allclose(slow[name], base[name], rtol=2e-3, err_msg=name)
-    np.testing.assert_allclose(small_j["latent_momentum"], base["latent_momentum"], rtol=1e-9)
-    np.testing.assert_allclose(small_j["energy"], base["energy"], rtol=1e-9)
-    # Hand values: a static prediction scores 1; momenta predicted 10 % too large, 0.01.
-    static = _window_prediction(1.0, 1.0, 1.0)
-    static = static._replace(predicted_rotations=jnp.broadcast_to(static.encoded_rotations[:, :1], (1, 5, 3, 3)))
-    assert float(model.loss_terms(images, static, relative_latent_terms=True)["latent_rotation"]) == pytest.approx(1.0)
-    np.testing.assert_allclose(base["latent_momentum"], 0.01, rtol=1e-9)
-
-
-def test_a_decoder_that_l_dyn_does_not_train_gets_only_the_reconstructions_gradient():
-    spec = model.ModelSpec(frame_dt=1.0, predictions_train_decoder=False)
-    variables = model.init_variables(spec, key=jax.random.key(0))
-    frames = jax.random.uniform(jax.random.key(1), (2, 3, 28, 28, 3))
-
-    @jax.jit
-    def jacobian(params):
-        def ae_and_dyn(params):
-            prediction, _ = model.predict_windows(spec, {**variables, "params": params}, frames, train=True)
-            terms = model.loss_terms(frames, prediction)
-            return jnp.stack([terms["ae"], terms["dyn"]])
-
-        return jax.jacrev(ae_and_dyn)(params)
-
-    grads = jacobian(variables["params"])
-
-    def size(tree, row):
-        return float(sum(jnp.abs(leaf[row]).sum() for leaf in jax.tree.leaves(tree)))
-
-    assert size(grads["decoder"], 1) == 0.0 and size(grads["decoder"], 0) > 0  # only L_ae trains the decoder
-    assert size(grads["encoder"], 1) > 0 and size(grads["inertia"], 1) > 0  # L_dyn still trains these
-    assert size(grads["inertia"], 0) == 0.0  # and L_ae no longer sees the predictions through batch norm

@@ -59,15 +59,12 @@ def get_config() -> ml_collections.ConfigDict:
     config.dataset.val_fraction = 0.1
 
     config.model = ml_collections.ConfigDict()
-    # "mirror": the paper's shapes; "upsample"; "ray": a per-pixel MLP on the body-frame
-    # viewing ray (not the paper's; so3jax/networks.py, BUILD_NOTES.md "Learning in a CPU budget").
+    # "mirror": the paper's shapes; "ray": a per-pixel MLP on the body-frame viewing ray
+    # (not the paper's; so3jax/networks.py, BUILD_NOTES.md "Learning").
     config.model.decoder_kind = "mirror"
     config.model.ray_decoder_width = 64  # the ray decoder's hidden units a layer
     config.model.ray_decoder_depth = 3  # and its hidden layers
     config.model.ray_decoder_octaves = 0  # Fourier features of its inputs (0: none)
-    # The paper decodes reconstructions and predictions in one call, so L_dyn trains the
-    # decoder too; False: predictions through a stop-gradient copy (so3jax.model.ModelSpec).
-    config.model.predictions_train_decoder = True
     config.model.time_unit = "seconds"  # the paper's dt = 1e-3; "frames" measures time in frames
     config.model.solver = "rk4"
     # so3jax.layers implementations (same mathematics): "auto" takes the custom CPU
@@ -100,14 +97,6 @@ def get_config() -> ml_collections.ConfigDict:
     # Window-length curriculum "start_step:seq_len,...", e.g. "0:5,1500:10" (empty: always
     # training.seq_len). Validation always uses training.seq_len.
     config.recipe.seq_len_curriculum = ""
-    # The latent terms' encoded side as a constant target (stop-gradient): they train the
-    # dynamics, and cannot pull every encoding toward a static latent (so3jax.model.loss_terms).
-    # Not the paper's, which trains both sides.
-    config.recipe.detach_latent_targets = False
-    # Each latent term divided by that of a trivial prediction (static latent, zero momentum,
-    # mean energy): scale-free, so slowing the latent does not lower it (so3jax.model.loss_terms).
-    # Not the paper's.
-    config.recipe.relative_latent_terms = False
 
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3

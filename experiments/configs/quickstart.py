@@ -7,15 +7,11 @@ Generates 200 uniform-prism trajectories x 100 frames (a few seconds), then trai
 QUICKSTART_STEPS steps at batch 32 on 2 CPU cores (8-10 minutes) and prints the
 reconstruction MSE of the val and test trajectories next to the mean-image MSE; `make
 run` then evaluates the 30-step rollouts and writes the figures.
-Measured (2026-12-14, BUILD_NOTES.md): test reconstruction MSE 0.031 against 0.060 for
-the mean training image; 30-step rollout MSE x 1e3 60.8 against 81.7 for repeating the
-last frame; the encoded latent turns 0.075 rad a frame (truth 0.069); the inertia has
-barely left its isotropic start. Departures from the paper's recipe,
-each chosen because it made the first minutes of learning visible on a CPU (see
-BUILD_NOTES.md, "Model and training"): the faster "upsample" decoder, time measured in
-frames (so pi and the energy are O(0.1-1), not O(100-1e4), and do not swamp the image
-terms), an autoencoder-only warm-up with a linear ramp of the other terms after it, and
-windows of 5 frames.
+Departures from the paper's recipe, each chosen because it made the first minutes of
+learning visible on a CPU (BUILD_NOTES.md, "Model"): time measured in frames (so pi and
+the energy are O(0.1-1), not O(100-1e4), and do not swamp the image terms), an
+autoencoder-only warm-up with a linear ramp of the other terms after it, and windows of 5
+frames. Measured figures: BUILD_NOTES.md, "Model", "Quickstart".
 """
 
 from experiments.configs import default
@@ -29,7 +25,7 @@ def get_config():
     generation = config.dataset.generation
     generation.preset = "uniform_prism"
     generation.num_trajectories = 200
-    config.model.decoder_kind = "upsample"
+    config.model.decoder_kind = "mirror"
     config.model.time_unit = "frames"
     config.recipe.ae_warmup_steps = 500
     config.recipe.dynamics_ramp_steps = 500
