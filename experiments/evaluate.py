@@ -1,6 +1,6 @@
 """Evaluates a trained run: ``python -m experiments.evaluate --workdir=DIR``.
 
-    python -m experiments.evaluate --workdir=runs/prism_cpu/model [--checkpoint=best]
+    python -m experiments.evaluate --workdir=runs/cpu/uniform_prism/model [--checkpoint=best]
 
 Scores the train and test splits with the paper's 30-step rollout protocol (the frames
 are in so3jax/evaluate.py's docstring), writes ``DIR/eval.json`` and ``DIR/figures/``

@@ -1,6 +1,6 @@
 """Prints the paper's tables as Markdown from eval.json files.
 
-    python -m experiments.table --workdirs runs/prism_cpu/model runs/prism_cpu/lstm ...
+    python -m experiments.table --workdirs runs/cpu/uniform_prism/model runs/cpu/uniform_prism/lstm ...
     python -m experiments.table --split=val --workdirs ...   (to choose a recipe on)
 
 Table 1 (the paper's "pixel MSE over a 30 step unroll", x 1e3, mean +- std over
@@ -225,7 +225,17 @@ def below_from(errors, reference) -> int | None:
 
 
 def targets_table(results: list[dict], split: str = "test") -> str:
-    """Issue 5's targets for each run: horizons, latent speed, inertia."""
+    """The learning targets of each run: horizons, latent speed, inertia.
+
+    Args:
+      results: eval.json contents.
+      split: the split to read.
+
+    Returns:
+      A Markdown table: the 30-step ratio to repeating the last frame, the first step from
+      which the run stays below it, the latent speed ratio, the inertia error and the
+      alignment residual.
+    """
     _check_split(results, split)
     header = [
         "| Dataset | Method | 30-step / repeat-last | below repeat-last from step | latent speed / true "
@@ -299,8 +309,7 @@ def main(argv):
             f"Ablation: without L_dyn ({split} split)\n\n" + ablation_table(results, split),
             f"Error per predicted step ({split} split)\n\n" + horizon_table(results, split),
             f"Latent space ({split} split)\n\n" + latent_table(results, split),
-            f"Issue 5's targets ({split} split; met: < 1, <= 5, within 0.9-1.1, <= 10 %)\n\n"
-            + targets_table(results, split),
+            f"Targets ({split} split; met: < 1, <= 5, within 0.9-1.1, <= 10 %)\n\n" + targets_table(results, split),
         )
     except ValueError as error:
         raise app.UsageError(str(error)) from None

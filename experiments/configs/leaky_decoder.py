@@ -1,6 +1,6 @@
 """The paper's leaky decoder, only to measure how much of the paper's figures it explains.
 
-    python -m experiments.run --config=experiments/configs/leaky_decoder.py:uniform_prism_cpu --workdir=runs/prism_cpu/leaky
+    python -m experiments.run --config=experiments/configs/leaky_decoder.py:cpu/uniform_prism --workdir=runs/cpu/uniform_prism/leaky_decoder
 
 The model of the base config with the paper's public decoder: every frame, predicted ones
 included, is max-unpooled with the encoder's pooling indices of the ground-truth frame

@@ -1,6 +1,6 @@
 """The paper's LSTM baseline on a dataset config's data, backbone and budget.
 
-    python -m experiments.run --config=experiments/configs/lstm.py:uniform_prism_cpu --workdir=runs/prism_cpu/lstm
+    python -m experiments.run --config=experiments/configs/lstm.py:cpu/uniform_prism --workdir=runs/cpu/uniform_prism/lstm
 
 Three LSTM layers of 50 units on the 6-d latent (so3jax/baselines.py), trained on L_ae,
 L_dyn and the latent MSE, teacher-forced one step ahead; evaluated recursively from 9

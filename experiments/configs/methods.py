@@ -17,7 +17,6 @@ BASE_CONFIGS = (
     "nu_cube",
     "nu_prism",
     "quickstart",
-    "uniform_prism_cpu",
     "cpu",
     "test",
 )

@@ -1,6 +1,6 @@
 """The paper's ablation: the model without L_dyn, on a dataset config's data and budget.
 
-    python -m experiments.run --config=experiments/configs/no_dyn.py:uniform_prism_cpu --workdir=runs/prism_cpu/no_dyn
+    python -m experiments.run --config=experiments/configs/no_dyn.py:cpu/uniform_prism --workdir=runs/cpu/uniform_prism/no_dyn
 
 Everything as the base config except loss_weights.dyn = 0: the predicted rotations are
 tied to the images only through the latent losses.
