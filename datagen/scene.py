@@ -303,7 +303,7 @@ class Preset:
 UNIFORM_CUBE_INVERSE_INERTIA = 3.0 * np.eye(3)
 UNIFORM_PRISM_INVERSE_INERTIA = np.diag([2.4, 0.71, 0.6])
 # The paper's appendix, verbatim. The cube's is indefinite and the prism's inverse breaks
-# the triangle inequality (PAPER_NOTES.md): no physical body has either.
+# the triangle inequality (BUILD_NOTES.md, "The paper's errata"): no physical body has either.
 PAPER_NU_CUBE_INVERSE_INERTIA = np.array(
     [
         [4.52677669, -2.61906366, -0.43651061],

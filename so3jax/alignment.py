@@ -5,7 +5,7 @@ encoder may learn ``R_enc_t = C R_t B^T`` with a world-side ``C`` (a fixed chang
 camera frame) and a body-side ``B`` (a fixed change of body frame). The body-frame
 angular velocity then transforms as ``Omega_enc = B Omega`` and the inertia as
 ``J_enc = s B J B^T`` for any positive scale ``s`` (Euler's equation does not fix it,
-PAPER_NOTES.md "Identifiability"). So a learned ``J`` is compared with the truth by
+BUILD_NOTES.md, "The paper's errata"). So a learned ``J`` is compared with the truth by
 scale- and frame-free quantities, the sorted eigenvalues over their sum, and its
 principal axes only after ``B`` is estimated by `align_latent_frame`.
 """

@@ -10,7 +10,7 @@ inertia tensor ``J^-1`` (body frame, symmetric positive definite)::
 
 where, for scalar-first quaternions, ``Q(Omega) = [[0, -Omega^T], [Omega, -hat(Omega)]]``
 (``1/2 Q(Omega) q`` is the Hamilton product ``1/2 q * (0, Omega)``). The paper drops the
-factor 1/2 (PAPER_NOTES.md); it is here.
+factor 1/2 (BUILD_NOTES.md, "The paper's errata"); it is here.
 
 Invariants: the energy ``h(pi) = 1/2 pi . J^-1 pi``, the Casimir ``|pi|`` and the
 world-frame angular momentum ``R(q) pi``.

@@ -4,7 +4,7 @@ A moment-of-inertia tensor ``J`` (body frame) of a real body is symmetric positi
 definite and its principal moments satisfy the triangle inequalities
 ``J1 + J2 >= J3`` for every ordering (because ``J_i = sum m (r_j^2 + r_k^2)``). The
 paper's non-uniform cube ``J^-1`` is indefinite and its non-uniform prism breaks the
-triangle inequality (PAPER_NOTES.md); `validate_inertia` says so.
+triangle inequality (BUILD_NOTES.md, "The paper's errata"); `validate_inertia` says so.
 
 From images alone ``J`` is identifiable only up to a positive scale and a constant
 rotation of the latent frame; `normalised_principal_moments` is the scale- and

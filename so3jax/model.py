@@ -21,7 +21,7 @@ parameters sit under ``"lstm"`` or ``"neural_ode"`` in place of ``"inertia"``.
 ``ModelSpec.unpool_with_ground_truth_indices`` is the paper's leaky decoder, an explicit
 opt-in that exists only to measure the leak: every frame, predicted ones included, is
 decoded by max-unpooling with the pooling indices of the encoder applied to the
-ground-truth frame of the same step (PAPER_NOTES.md, "information leak").
+ground-truth frame of the same step (BUILD_NOTES.md, "The paper's errata").
 """
 
 import dataclasses

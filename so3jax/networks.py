@@ -5,8 +5,8 @@ Encoder: image ``(H, W, 3)`` in [0, 1] -> 6 numbers ``(u, v)``; the projection t
 
 Decoder: the 6 numbers of `so3jax.so3.s2s2_from_rotation` -> image in [0, 1]. It sees the
 rotation and nothing else: the paper's public decoder max-unpools with the pooling indices
-of the encoder applied to the ground-truth frame it is predicting (PAPER_NOTES.md,
-"information leak"). Here the unpooling is a nearest-neighbour upsampling, so a predicted
+of the encoder applied to the ground-truth frame it is predicting (BUILD_NOTES.md,
+"The paper's errata"). Here the unpooling is a nearest-neighbour upsampling, so a predicted
 frame is a function of its predicted rotation alone. The leaky variant exists only to
 measure how much of the paper's figures that leak explains: ``Encoder(...,
 return_pool_masks=True)`` returns the one-hot argmax masks of its two max-pools and
@@ -98,7 +98,7 @@ class _MirrorDecoderBlock(nn.Module):
     A stride-1 VALID transposed 3x3 convolution is a VALID convolution of the input
     padded by 2 ("FULL"): same function class, faster gradients on CPU. Given
     ``(x, mask)`` instead of ``x`` it max-unpools: the upsampled values are kept only at
-    the mask's argmax positions (the paper's public decoder, PAPER_NOTES.md).
+    the mask's argmax positions (the paper's public decoder).
     """
 
     features: tuple[int, int]

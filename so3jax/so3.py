@@ -231,7 +231,7 @@ def angular_velocity(rotation_0: Rotation, rotation_1: Rotation, dt: float | Sca
     Returns the constant ``Omega`` with ``R1 = R0 exp(dt hat(Omega))``, i.e.
     ``Omega = log(R0^T R1) / dt``. This replaces the paper's eigen-decomposition
     estimator, which loses the factor 1/2 and fails for rotations under ~0.03 rad
-    (see PAPER_NOTES.md); it is exact and differentiable for two identical frames.
+    (BUILD_NOTES.md, "The paper's errata"); it is exact and differentiable for two identical frames.
 
     Args:
       rotation_0: ``(..., 3, 3)`` orientation at time t.

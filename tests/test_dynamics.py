@@ -110,7 +110,7 @@ def test_uniform_cube_keeps_pi_constant_and_spins_about_it(x64):
 
 
 def test_angular_velocity_from_a_simulated_pair_reproduces_the_simulation(x64):
-    # PAPER_NOTES erratum: Omega = log(R0^T R1) / dt, then pi0 = J Omega0, forward.
+    # The paper's erratum (BUILD_NOTES.md): Omega = log(R0^T R1) / dt, then pi0 = J Omega0, forward.
     # For the cube Omega is constant and R_t = R0 exp(t Omega) exactly, so the two-frame
     # estimate must be exact and the forward rollout must reproduce every later frame.
     q0, pi0 = initial_state(9)

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation as ScipyRotation
 
 from so3jax import inertia
 
-# The paper's appendix tensors, given as J^-1 (PAPER_NOTES.md).
+# The paper's appendix tensors, given as J^-1 (BUILD_NOTES.md, "The paper's errata").
 PAPER_NU_CUBE_INVERSE = np.array(
     [
         [4.52677669, -2.61906366, -0.43651061],
@@ -80,7 +80,7 @@ def test_validate_refuses_paper_non_uniform_cube():
     with pytest.raises(ValueError, match="paper_nu_cube.*not positive definite"):
         inertia.validate_inverse_inertia(PAPER_NU_CUBE_INVERSE, name="paper_nu_cube")
     eigenvalues = np.linalg.eigvalsh(PAPER_NU_CUBE_INVERSE)
-    np.testing.assert_allclose(eigenvalues, [-1.02, 0.76, 6.0], atol=0.02)  # as PAPER_NOTES.md says
+    np.testing.assert_allclose(eigenvalues, [-1.02, 0.76, 6.0], atol=0.02)  # as BUILD_NOTES.md says
 
 
 def test_validate_flags_paper_non_uniform_prism():

@@ -4,7 +4,7 @@
 
 The model of the base config with the paper's public decoder: every frame, predicted ones
 included, is max-unpooled with the encoder's pooling indices of the ground-truth frame
-at the same step (PAPER_NOTES.md). A prediction then sees the frame it predicts; its
+at the same step (BUILD_NOTES.md, "The paper's errata"). A prediction then sees the frame it predicts; its
 figures are not predictions, and every table row of this config is marked so.
 """
 
