@@ -4,14 +4,16 @@
     python -m experiments.evaluate --workdir=runs/quickstart
 
 Generates 200 uniform-prism trajectories x 100 frames (a few seconds), then trains
-QUICKSTART_STEPS steps at batch 32 on 2 CPU cores (8-10 minutes) and prints the
-reconstruction MSE of the val and test trajectories next to the mean-image MSE; `make
-run` then evaluates the 30-step rollouts and writes the figures.
+QUICKSTART_STEPS steps at batch 32 x 5 frames on the CPU (0.32 s a step on 2 idle cores)
+and prints the reconstruction MSE of the val and test trajectories next to the mean-image
+MSE; `make run` then evaluates the 30-step rollouts and writes the figures.
 Departures from the paper's recipe, each chosen because it made the first minutes of
 learning visible on a CPU (BUILD_NOTES.md, "Model"): time measured in frames (so pi and
 the energy are O(0.1-1), not O(100-1e4), and do not swamp the image terms), an
 autoencoder-only warm-up with a linear ramp of the other terms after it, and windows of 5
-frames. Measured figures: BUILD_NOTES.md, "Model", "Quickstart".
+frames. Measured (2026-12-16): test reconstruction MSE 0.036 against 0.060 for the mean
+training image; 30-step rollout MSE x 1e3 59.4 against 81.7 for repeating the last frame
+(BUILD_NOTES.md, "Quickstart").
 """
 
 from experiments.configs import default
