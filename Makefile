@@ -34,7 +34,7 @@ bench: $(STAMP)
 	$(PY) -m experiments.benchmark_train_step
 
 # One worker a core (at most 4), one test file a worker: module fixtures (the trained
-# workdir of test_evaluate.py) are built once, and the workers share the session's XLA
+# workdir of test_evaluate.py) are built once, and the workers share the test run's XLA
 # compilation cache (tests/conftest.py), so a program compiled by one is loaded by the other.
 test: $(STAMP)
 	$(PY) -m pytest -q --numprocesses=auto --maxprocesses=4 --dist=loadfile

@@ -23,8 +23,8 @@ settings.register_profile("thorough", max_examples=1000, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 
-# Runs of the same config in one session (resume tests, subprocesses) compile identical
-# programs; a session-wide persistent compilation cache compiles each of them once.
+# Runs of the same config in one test run (resume tests, subprocesses) compile identical
+# programs; one persistent compilation cache for the whole run compiles each of them once.
 # The first process to load this file (pytest itself, or its xdist controller) makes the
 # cache and removes it at exit; xdist workers and the tests' subprocesses inherit it.
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:

@@ -1,6 +1,6 @@
 """so3jax.train and so3jax.train_step on the test config: learning, resume, sharding, NaN.
 
-One tiny dataset is generated per session with the datagen command line; each run here
+One tiny dataset is generated per test run with the datagen command line; each run here
 trains a few steps of the test config (experiments/configs/test.py) on it.
 """
 
