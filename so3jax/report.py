@@ -41,6 +41,8 @@ REMOVED_OPTIONS = {
     "recipe.relative_latent_terms": False,
     "model.predictions_train_decoder": True,
 }
+# Values of fields that stay, removed for the same reason (BUILD_NOTES.md, "Speed").
+REMOVED_VALUES = {"model.decoder_kind": ("upsample",)}
 
 # The rows of the per-step figure, the method first (so3jax.evaluate.SplitEvaluation).
 ROW_LABELS = {
@@ -55,8 +57,9 @@ def drop_removed_options(stored: dict, path: pathlib.Path) -> dict:
     """``stored`` without the `REMOVED_OPTIONS` an older run's config.json may hold.
 
     A removed option at its old default changed nothing, so it is dropped with a logged
-    note; at any other value the run was trained by code that no longer exists, and its
-    figures could not be told apart from the paper's recipe, so it is refused.
+    note; at any other value, or with one of the `REMOVED_VALUES`, the run was trained by
+    code that no longer exists, and its figures could not be told apart from today's, so
+    it is refused.
 
     Args:
       stored: the parsed config.json.
@@ -66,9 +69,18 @@ def drop_removed_options(stored: dict, path: pathlib.Path) -> dict:
       A copy of ``stored`` without the removed fields.
 
     Raises:
-      ValueError: a removed option is set to other than its old default.
+      ValueError: a removed option is set to other than its old default, or a field holds
+        a removed value.
     """
     stored = json.loads(json.dumps(stored))
+    for name, removed in REMOVED_VALUES.items():
+        section, field = name.split(".")
+        value = stored.get(section, {}).get(field)
+        if value in removed:
+            raise ValueError(
+                f"{path}: {name}={value!r} was removed, so this version cannot evaluate or resume the run; use the "
+                f"version that trained it, or train again in another workdir"
+            )
     dropped = []
     for name, old_default in REMOVED_OPTIONS.items():
         section, field = name.split(".")

@@ -357,6 +357,12 @@ def test_a_run_trained_with_a_removed_option_is_refused_by_name(tmp_path, name):
         report.load_config(workdir)
 
 
+def test_a_run_of_the_removed_upsample_decoder_is_refused(tmp_path):
+    workdir = _old_workdir(tmp_path, **{"model.decoder_kind": "upsample"})
+    with pytest.raises(ValueError, match="model.decoder_kind='upsample' was removed"):
+        report.load_config(workdir)
+
+
 @pytest.mark.parametrize("command", ["evaluate", "run"])
 def test_evaluating_or_resuming_such_a_run_exits_with_the_message_and_no_traceback(tmp_path, command):
     workdir = _old_workdir(tmp_path, **{"recipe.relative_latent_terms": True})
