@@ -88,7 +88,17 @@ def _png_calls(rng):
 
 @pytest.mark.parametrize(
     "name",
-    ["strip.png", "s2s2.png", "inertia.png", "momentum.png", "energy.png", "loss.png", "horizon.png", "grid.png", "axes.png"],
+    [
+        "strip.png",
+        "s2s2.png",
+        "inertia.png",
+        "momentum.png",
+        "energy.png",
+        "loss.png",
+        "horizon.png",
+        "grid.png",
+        "axes.png",
+    ],
 )
 def test_every_png_figure_is_written_whole_and_alone(tmp_path, rng, name):
     function, args, kwargs = _png_calls(rng)[name]
@@ -284,7 +294,10 @@ def test_principal_axis_overlays_project_through_the_datasets_camera():
     dataset = types.SimpleNamespace(metadata={"camera": {"position": [0.0, 0.0, 3.6], "fovy_degrees": 30.0}})
     latent = {
         "alignment": {"body_rotation": np.eye(3).tolist()},
-        "inertia": {"learned_inertia": np.diag([0.1, 0.4, 0.5]).tolist(), "true_inertia": np.diag([1.0, 4.0, 5.0]).tolist()},
+        "inertia": {
+            "learned_inertia": np.diag([0.1, 0.4, 0.5]).tolist(),
+            "true_inertia": np.diag([1.0, 4.0, 5.0]).tolist(),
+        },
     }
     learned, true = report._axis_overlays(dataset, np.eye(3)[None], np.eye(3)[None], latent, 28)
     centre = 13.5

@@ -1,10 +1,10 @@
 """The paper's leaky decoder, only to measure how much of the paper's figures it explains.
 
-    python -m experiments.run --config=experiments/configs/leaky_decoder.py:uniform_prism_cpu --workdir=runs/prism_cpu/leaky
+    python -m experiments.run --config=experiments/configs/leaky_decoder.py:cpu/uniform_prism --workdir=runs/cpu/uniform_prism/leaky_decoder
 
 The model of the base config with the paper's public decoder: every frame, predicted ones
 included, is max-unpooled with the encoder's pooling indices of the ground-truth frame
-at the same step (PAPER_NOTES.md). A prediction then sees the frame it predicts; its
+at the same step (BUILD_NOTES.md, "The paper's errata"). A prediction then sees the frame it predicts; its
 figures are not predictions, and every table row of this config is marked so.
 """
 
