@@ -53,6 +53,11 @@ class SearchSpec:
       learning_rate: Adam's step size on the splats.
       init_extent: half side of the cube the initial splat means are drawn from.
       init_size: the splats' initial sigma.
+      restarts: independent starts (random clouds) run for ``restart_rounds`` rounds
+        each; the one whose body fits the frames best at its assigned poses (pixel MSE,
+        `assignment_mse`) goes on for the remaining rounds. EM from a random cloud
+        sometimes settles with every pose ~0.4 rad off; the fit tells which start did not.
+      restart_rounds: rounds each start runs before the choice.
     """
 
     grid_size: int = 4608
@@ -67,6 +72,8 @@ class SearchSpec:
     learning_rate: float = 1e-2
     init_extent: float = 0.5
     init_size: float = 0.12
+    restarts: int = 1
+    restart_rounds: int = 6
 
 
 def template_costs(frames: jax.Array, templates: jax.Array) -> jax.Array:
@@ -198,6 +205,21 @@ class PoseSearch:
         return self.paths(small.reshape(*small.shape[:2], -1), self.templates(body))
 
 
+def assignment_mse(search: PoseSearch, body: splats.SplatBody, frames: jax.Array, scored: jax.Array) -> float:
+    """Full-resolution pixel MSE of ``scored`` frames against the body at their E-step poses.
+
+    Args:
+      search: the jitted EM pieces.
+      body: the splat body.
+      frames: ``(N, T, H, W, 3)`` all frames (the E-step needs whole trajectories).
+      scored: ``(n, H, W, 3)`` the frames scored, every k-th of the flattened ``frames``.
+    """
+    flat = frames.reshape(-1, *frames.shape[2:])
+    step = max(1, flat.shape[0] // scored.shape[0])
+    rotations = search.grid_rotations[search.assign(body, frames).reshape(-1)][::step][: scored.shape[0]]
+    return float(body_loss(body, scored, rotations, search.camera))
+
+
 def discover_poses(
     frames: np.ndarray,
     camera: splats.Camera,
@@ -224,20 +246,39 @@ def discover_poses(
     frames = jnp.asarray(frames, jnp.float32)
     num_trajectories, num_frames = frames.shape[:2]
     search = PoseSearch(spec, camera, frames.shape[2])
-    init_key, loop_key = jax.random.split(key)
-    body = splats.init_splat_body(spec.num_splats, key=init_key, extent=spec.init_extent, size=spec.init_size)
-    opt_state = search.optimizer.init(body)
     flat_frames = frames.reshape(-1, *frames.shape[2:])
-    fit, indices = [], None
-    for round_index in tqdm(range(spec.rounds), desc="pose search", unit="round", disable=not show_progress):
-        indices = search.assign(body, frames)
-        rotations = search.grid_rotations[indices.reshape(-1)]
-        if monitor is not None:
-            monitor(round_index, np.asarray(rotations).reshape(num_trajectories, num_frames, 3, 3))
-        body, opt_state, loss = search.m_step(
-            body, opt_state, flat_frames, rotations, jax.random.fold_in(loop_key, round_index)
-        )
-        fit.append(float(loss))
+    scored = flat_frames[:: max(1, len(flat_frames) // 256)]
+
+    def run_rounds(body, opt_state, rounds, loop_key, fit, first_round):
+        for offset in range(rounds):
+            round_index = first_round + offset
+            indices = search.assign(body, frames)
+            rotations = search.grid_rotations[indices.reshape(-1)]
+            if monitor is not None:
+                monitor(round_index, np.asarray(rotations).reshape(num_trajectories, num_frames, 3, 3))
+            body, opt_state, loss = search.m_step(
+                body, opt_state, flat_frames, rotations, jax.random.fold_in(loop_key, round_index)
+            )
+            fit.append(float(loss))
+            progress.update(1)
+        return body, opt_state
+
+    restarts = max(1, spec.restarts)
+    probe = min(spec.restart_rounds, spec.rounds) if restarts > 1 else 0
+    progress = tqdm(
+        total=restarts * probe + spec.rounds - probe, desc="pose search", unit="round", disable=not show_progress
+    )
+    starts = []
+    for restart in range(restarts):
+        init_key, loop_key = jax.random.split(jax.random.fold_in(key, restart) if restarts > 1 else key)
+        body = splats.init_splat_body(spec.num_splats, key=init_key, extent=spec.init_extent, size=spec.init_size)
+        opt_state, fit = search.optimizer.init(body), []
+        body, opt_state = run_rounds(body, opt_state, probe, loop_key, fit, 0)
+        score = assignment_mse(search, body, frames, scored) if restarts > 1 else 0.0
+        starts.append((score, restart, body, opt_state, loop_key, fit))
+    _, _, body, opt_state, loop_key, fit = min(starts, key=lambda start: (start[0], start[1]))
+    body, opt_state = run_rounds(body, opt_state, spec.rounds - probe, loop_key, fit, probe)
+    progress.close()
     indices = np.asarray(search.assign(body, frames))
     return PoseSearchResult(
         body=jax.tree.map(np.asarray, body),

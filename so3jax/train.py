@@ -149,10 +149,10 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         )
     if config.get("pose_init") is not None and config.pose_init.enabled:
         for field in ("search_trajectories", "grid_size", "num_neighbours", "num_splats", "search_rounds",
-                      "amortise_batch"):  # fmt: skip
+                      "search_restarts", "amortise_batch"):  # fmt: skip
             if not int(config.pose_init[field]) > 0:
                 raise ValueError(f"config.pose_init.{field} must be positive, got {config.pose_init[field]!r}")
-        for field in ("label_trajectories", "refine_steps", "amortise_steps"):
+        for field in ("label_trajectories", "refine_steps", "amortise_steps", "search_restart_rounds"):
             if not int(config.pose_init[field]) >= 0:
                 raise ValueError(f"config.pose_init.{field} must be non-negative, got {config.pose_init[field]!r}")
         if not config.pose_init.num_neighbours <= config.pose_init.grid_size:
@@ -208,6 +208,7 @@ def pose_init_spec_from_config(config: ml_collections.ConfigDict) -> pose_init.P
     search = pose_search.SearchSpec(
         grid_size=int(fields.grid_size), num_neighbours=int(fields.num_neighbours), num_splats=int(fields.num_splats),
         rounds=int(fields.search_rounds), smoothness_weight=float(fields.smoothness_weight),
+        restarts=int(fields.search_restarts), restart_rounds=int(fields.search_restart_rounds),
     )  # fmt: skip
     return pose_init.PoseInitSpec(
         search=search, fit=trajectory_fit.FitSpec(), search_trajectories=int(fields.search_trajectories),

@@ -29,9 +29,9 @@ def get_config(preset: str = "uniform_prism"):
     config.optimizer.lr_warmup_steps = 100
     config.training.batch_size = 32
     config.training.seq_len = 10
-    config.training.num_steps = 1000
+    config.training.num_steps = 500
     config.training.log_every = 50
-    config.training.eval_every = 250
-    config.training.checkpoint_every = 250
+    config.training.eval_every = 100
+    config.training.checkpoint_every = 100
     config.training.val_windows = 256
     return config
