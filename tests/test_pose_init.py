@@ -13,7 +13,7 @@ from so3jax import inertia, pose_init, pose_search, train
 
 TINY_POSE_INIT = dict(
     enabled=True, search_trajectories=2, grid_size=256, num_neighbours=8, num_splats=16, search_rounds=2,
-    refine_steps=50, amortise_steps=4, amortise_batch=4,
+    refine_steps=50, amortise_steps=4, amortise_batch=4, search_restarts=1,
 )  # fmt: skip
 
 

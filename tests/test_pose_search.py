@@ -1,5 +1,6 @@
 """so3jax.pose_search: template scoring, the Viterbi path, and the E-step on a known pose set."""
 
+import dataclasses
 import itertools
 
 import jax
@@ -69,3 +70,22 @@ def test_the_e_step_recovers_a_known_pose_set():
     walks = np.asarray(walks)
     frames = splats.render_many(body, search.grid_rotations[walks.reshape(-1)], camera, 16).reshape(2, 10, 16, 16, 3)
     np.testing.assert_array_equal(np.asarray(search.assign(body, frames)), walks)
+
+
+def test_restarts_go_on_from_the_start_that_fits_the_pixels_best(monkeypatch):
+    # Scores rigged so that one start wins: the result must be that start's own run,
+    # which is the single-start search from the same derived key.
+    spec = pose_search.SearchSpec(grid_size=64, num_neighbours=4, num_splats=4, rounds=3, restarts=2, restart_rounds=1)
+    camera = splats.Camera(distance=3.6)
+    frames = np.random.default_rng(0).uniform(size=(1, 4, 8, 8, 3)).astype(np.float32)
+    key = jax.random.key(0)
+    single = dataclasses.replace(spec, restarts=1)
+    for scores, winner in (([1.0, 0.5], 1), ([0.5, 1.0], 0)):
+        rigged = iter(scores)
+        monkeypatch.setattr(pose_search, "assignment_mse", lambda *args, rigged=rigged: next(rigged))
+        chosen = pose_search.discover_poses(frames, camera, spec, key=key, show_progress=False)
+        alone = pose_search.discover_poses(
+            frames, camera, single, key=jax.random.fold_in(key, winner), show_progress=False
+        )
+        np.testing.assert_allclose(chosen.body.means, alone.body.means, atol=1e-6)
+        assert chosen.fit_mse.shape == (3,)
