@@ -1,0 +1,80 @@
+"""How close each pose-first stage came to the truth: ``python -m experiments.pose_report --workdir=DIR``.
+
+    python -m experiments.pose_report --workdir=runs/pose/uniform_prism
+
+Reads the stage caches of a pose-first run (``DIR/pose_init/``, so3jax/pose_init.py) and
+scores each stage's poses of the training trajectories it labelled against the dataset's
+true rotations, after the two-sided alignment of so3jax.alignment (the poses are in the
+splat body's frame): mean and median angle, the fraction of frames within 0.2 rad, and,
+for the stages that fit J, the normalised moments and principal-axis angles against the
+truth. Diagnostics only: training never reads the true rotations.
+"""
+
+import json
+import pathlib
+
+import numpy as np
+from absl import app, flags
+
+from so3jax import alignment, data, windows
+
+_WORKDIR = flags.DEFINE_string("workdir", None, "A pose-first run directory.", required=True)
+STAGES = ("search", "refine", "label")
+
+
+def stage_report(workdir: pathlib.Path) -> dict:
+    """``{stage: figures}`` for every stage cache present in ``workdir/pose_init``."""
+    config_path = workdir / "config.json"
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{config_path} not found: is {workdir} a workdir written by experiments.run?")
+    config = json.loads(config_path.read_text())
+    dataset = data.load_dataset(config["dataset"]["path"])
+    train = windows.split_trajectories(
+        dataset.images.shape[0],
+        test_fraction=config["dataset"]["test_fraction"],
+        val_fraction=config["dataset"]["val_fraction"],
+        seed=config["seed"],
+    )["train"]
+    report = {}
+    for stage in STAGES:
+        path = workdir / "pose_init" / f"{stage}.npz"
+        if not path.is_file():
+            continue
+        with np.load(path) as stored:
+            rotations = stored["rotations"].astype(np.float64)
+            fitted = stored["inertia"] if "inertia" in stored.files else None
+        truth = np.asarray(dataset.rotations[train[: len(rotations)]], np.float64)
+        fit = alignment.align_latent_frame(rotations, truth)
+        figures = {
+            "trajectories": int(len(rotations)),
+            "mean_rad": fit.residual_rad,
+            "median_rad": float(np.median(fit.angles_rad)),
+            "fraction_within_0.2_rad": float(np.mean(fit.angles_rad < 0.2)),
+        }
+        if fitted is not None:
+            figures["inertia"] = alignment.compare_inertia(fitted, np.linalg.inv(dataset.inverse_inertia), fit.body)
+        report[stage] = figures
+    return report
+
+
+def main(argv):
+    del argv
+    try:
+        report = stage_report(pathlib.Path(_WORKDIR.value))
+    except (FileNotFoundError, ValueError) as error:
+        raise app.UsageError(str(error)) from None
+    for stage, figures in report.items():
+        line = (
+            f"{stage:7s} {figures['trajectories']:4d} trajectories: mean {figures['mean_rad']:.3f} rad, median "
+            f"{figures['median_rad']:.3f}, within 0.2 rad {100 * figures['fraction_within_0.2_rad']:.1f} %"
+        )
+        if "inertia" in figures:
+            moments = ", ".join(f"{m:.3f}" for m in figures["inertia"]["learned_normalised_moments"])
+            truth = ", ".join(f"{m:.3f}" for m in figures["inertia"]["true_normalised_moments"])
+            angles = ", ".join(f"{a:.1f}" for a in figures["inertia"]["axis_angles_deg"])
+            line += f"; J moments {moments} (truth {truth}), axes {angles} deg"
+        print(line)
+
+
+if __name__ == "__main__":
+    app.run(main)
