@@ -1,36 +1,85 @@
-"""Times the jitted train step: images/s next to its FLOP count and the machine's matmul rate.
+"""Times the jitted train step that training runs: images/s next to its FLOPs and the matmul rate.
 
     python -m experiments.benchmark_train_step [--batch_sizes=256,32] [--seq_len=10] \
-        [--decoder_kind=mirror] [--repeats=5]
+        [--decoder_kind=mirror] [--repeats=5] [--conv_impl=auto --pool_impl=auto --conv_chunk_size=-1]
 
-A benchmark, not a test: for each batch size it compiles the step, runs two warm-up
-steps, then times ``--repeats`` steps one by one (each ended with ``block_until_ready``)
-and prints the median. "Images" are window frames: a step of batch B and window tau
-encodes B * tau frames (and decodes B * (2 tau - 1)). FLOPs are XLA's cost analysis of
-the compiled step; the matmul rate is a float32 1024^3 ``jnp.dot``, as a yardstick of
-what the machine can do. Set XLA_FLAGS in the environment before running to compare
-XLA options.
+A benchmark, not a test. The step is built as `experiments.run` builds it: the model spec
+and recipe of ``experiments/configs/default.py`` through `so3jax.train.model_spec_from_config`
+(so ``"auto"`` layers and chunking resolve as in training: the custom CPU gradients and
+chunks of `so3jax.train.CPU_CONV_CHUNK_SIZE` on CPU, plain XLA on GPU), and the XLA CPU
+flags of `experiments.xla_cpu` (``SO3JAX_NO_YNN=1`` leaves the YNN flag out, as for
+training). The flags override single fields. For each batch size it compiles the step,
+runs two warm-up steps, then times ``--repeats`` steps one by one (each ended with
+``block_until_ready``) and prints the median. "Images" are window frames: a step of
+batch B and window tau encodes B * tau frames (and decodes B * (2 tau - 1)).
+
+``conv GFLOP`` counts the convolutions' multiply-adds x 2 x 3 (forward, input gradient,
+kernel gradient) from their shapes; XLA's own cost analysis counts a scanned (chunked)
+body once, so it undercounts chunked steps and is not shown. The matmul rate is a
+float32 1024^3 ``jnp.dot``, as a yardstick of what the machine can do.
 """
 
-import os
-import statistics
-import time
+from experiments import xla_cpu
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-from absl import app, flags
+xla_cpu.add_training_flags()  # before jax is imported, as experiments.run
 
-from so3jax import model, train_step
-from so3jax.networks import DECODER_KINDS
+import os  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from absl import app, flags  # noqa: E402
+
+from experiments.configs import default  # noqa: E402
+from so3jax import data, model, train, train_step  # noqa: E402
+from so3jax.networks import DECODER_KINDS  # noqa: E402
 
 _BATCH_SIZES = flags.DEFINE_list("batch_sizes", ["256", "32"], "batch sizes to time")
 _SEQ_LEN = flags.DEFINE_integer("seq_len", 10, "window length")
 _DECODER_KIND = flags.DEFINE_enum("decoder_kind", "mirror", list(DECODER_KINDS), "decoder variant")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "timed steps per batch size")
-_CONV_IMPL = flags.DEFINE_enum("conv_impl", "xla", ["xla", "matmul_vjp"], "so3jax.layers convolution implementation")
-_CHUNK = flags.DEFINE_integer("conv_chunk_size", 0, "images per chunk of the convolution blocks (0: none)")
-_POOL_IMPL = flags.DEFINE_enum("pool_impl", "xla", ["xla", "mask_vjp"], "so3jax.layers max-pool implementation")
+_CONV_IMPL = flags.DEFINE_enum("conv_impl", "auto", ["auto", "xla", "matmul_vjp"], "config.model.conv_impl")
+_CHUNK = flags.DEFINE_integer("conv_chunk_size", -1, "config.model.conv_chunk_size (-1: the training default)")
+_POOL_IMPL = flags.DEFINE_enum("pool_impl", "auto", ["auto", "xla", "mask_vjp"], "config.model.pool_impl")
+
+# Encoder (in, out, output side) and mirror decoder convolutions at 28 x 28.
+_ENCODER_CONVS = ((3, 16, 26), (16, 16, 24), (16, 32, 10), (32, 32, 8))
+_MIRROR_CONVS = ((32, 32, 10), (32, 16, 12), (16, 16, 26), (16, 3, 28))
+
+
+def training_spec(
+    *, decoder_kind: str = "mirror", conv_impl: str = "auto", pool_impl: str = "auto", conv_chunk_size: int = -1
+) -> model.ModelSpec:
+    """The model spec `experiments.run` builds from the default config on 28 x 28 frames at dt = 1e-3.
+
+    Args:
+      decoder_kind, conv_impl, pool_impl, conv_chunk_size: the config fields of the same
+        names under ``config.model`` (``"auto"`` and -1 resolve for the backend, as in training).
+
+    Returns:
+      The `so3jax.model.ModelSpec`.
+    """
+    config = default.get_config()
+    config.model.decoder_kind = decoder_kind
+    config.model.conv_impl, config.model.pool_impl = conv_impl, pool_impl
+    config.model.conv_chunk_size = conv_chunk_size
+    # Only the image size and dt of a dataset enter the spec.
+    stand_in = data.RigidBodyDataset(
+        images=np.zeros((1, 1, 28, 28, 3), np.uint8), rotations=np.zeros((1, 1, 3, 3)),
+        angular_momentum=np.zeros((1, 1, 3)), metadata={"dt": 1e-3},
+    )  # fmt: skip
+    return train.model_spec_from_config(config, stand_in)
+
+
+def conv_gflop_per_step(spec: model.ModelSpec, batch_size: int, seq_len: int) -> float:
+    """Forward + input-gradient + kernel-gradient FLOPs of the step's convolutions (mirror decoder), or NaN."""
+    if spec.decoder_kind != "mirror" or spec.image_size != 28:
+        return float("nan")
+    per_image = lambda convs: sum(2.0 * side * side * 9 * cin * cout for cin, cout, side in convs)  # noqa: E731
+    decoded = batch_size * (2 * seq_len - 1)  # reconstructions and predictions (t >= 1)
+    return 3 * (batch_size * seq_len * per_image(_ENCODER_CONVS) + decoded * per_image(_MIRROR_CONVS)) / 1e9
 
 
 def matmul_gflops(size: int = 1024, repeats: int = 10) -> float:
@@ -46,54 +95,76 @@ def matmul_gflops(size: int = 1024, repeats: int = 10) -> float:
     return 2 * size**3 / statistics.median(times) / 1e9
 
 
+class CompiledTrainStep:
+    """A compiled train step of the default recipe on one fixed batch of windows.
+
+    Attributes:
+      compile_seconds: wall time of ``lower(...).compile()``.
+    """
+
+    def __init__(self, spec: model.ModelSpec, windows: jax.Array):
+        recipe = train_step.Recipe()
+        optimizer = train_step.make_optimizer(recipe)
+        self.state = train_step.init_train_state(spec, optimizer, key=jax.random.key(0))
+        self.windows = windows
+        step = jax.jit(train_step.make_train_step(spec, optimizer, recipe), donate_argnums=(0,))
+        start = time.perf_counter()
+        self.compiled = step.lower(self.state, windows, jax.random.key(0)).compile()
+        self.compile_seconds = time.perf_counter() - start
+        self.index = 0
+
+    def step(self) -> dict:
+        """Runs one step to completion; returns its metrics (on the device)."""
+        self.state, metrics = self.compiled(self.state, self.windows, jax.random.key(self.index))
+        self.index += 1
+        jax.block_until_ready((self.state, metrics))
+        return metrics
+
+    def time_steps(self, count: int) -> list[float]:
+        """Wall seconds of ``count`` steps, one by one."""
+        times = []
+        for _ in range(count):
+            begin = time.perf_counter()
+            self.step()
+            times.append(time.perf_counter() - begin)
+        return times
+
+
 def time_train_step(batch_size: int, seq_len: int, spec: model.ModelSpec, repeats: int) -> dict:
-    """Compiles and times one train step configuration."""
-    recipe = train_step.Recipe()
-    optimizer = train_step.make_optimizer(recipe)
-    state = train_step.init_train_state(spec, optimizer, key=jax.random.key(0))
-    batch = jax.random.uniform(jax.random.key(1), (batch_size, seq_len, 28, 28, 3))
-    step = jax.jit(train_step.make_train_step(spec, optimizer, recipe), donate_argnums=(0,))
-    start = time.perf_counter()
-    compiled = step.lower(state, batch, jax.random.key(0)).compile()
-    compile_seconds = time.perf_counter() - start
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, list | tuple) else cost
-    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
-    for index in range(2):
-        state, metrics = compiled(state, batch, jax.random.key(index))
-    jax.block_until_ready(metrics)
-    times = []
-    for index in range(repeats):
-        begin = time.perf_counter()
-        state, metrics = compiled(state, batch, jax.random.key(index))
-        jax.block_until_ready((state, metrics))
-        times.append(time.perf_counter() - begin)
+    """Compiles and times one train step configuration on uniform random windows."""
+    windows = jax.random.uniform(jax.random.key(1), (batch_size, seq_len, 28, 28, 3))
+    step = CompiledTrainStep(spec, windows)
+    for _ in range(2):
+        step.step()
+    times = step.time_steps(repeats)
     median = statistics.median(times)
+    flops = conv_gflop_per_step(spec, batch_size, seq_len)
     return {
-        "batch": batch_size, "compile_s": compile_seconds, "step_s": median,
-        "images_per_s": batch_size * seq_len / median, "gflop_per_step": flops / 1e9,
-        "achieved_gflops": flops / median / 1e9, "spread": (min(times), max(times)),
+        "batch": batch_size, "compile_s": step.compile_seconds, "step_s": median,
+        "images_per_s": batch_size * seq_len / median, "conv_gflop_per_step": flops,
+        "achieved_gflops": flops / median, "spread": (min(times), max(times)),
     }  # fmt: skip
 
 
 def main(argv):
     del argv
-    print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} x{jax.device_count()}; "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; decoder {_DECODER_KIND.value}, "
-          f"conv {_CONV_IMPL.value}, pool {_POOL_IMPL.value}, chunk {_CHUNK.value}")  # fmt: skip
+    spec = training_spec(
+        decoder_kind=_DECODER_KIND.value, conv_impl=_CONV_IMPL.value, pool_impl=_POOL_IMPL.value,
+        conv_chunk_size=_CHUNK.value,
+    )  # fmt: skip
+    print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} x{jax.device_count()}, "
+          f"{len(os.sched_getaffinity(0))} cores, load average {os.getloadavg()[0]:.1f}; "
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; decoder {spec.decoder_kind}, "
+          f"conv {spec.conv_impl}, pool {spec.pool_impl}, chunk {spec.conv_chunk_size}")  # fmt: skip
     print(f"float32 matmul 1024^3: {matmul_gflops():.1f} GFLOP/s")
     print(
-        f"{'batch':>6s} {'compile s':>10s} {'step s':>8s} {'images/s':>9s} {'GFLOP/step':>11s} {'GFLOP/s':>8s}  min-max s"
+        f"{'batch':>6s} {'compile s':>10s} {'step s':>8s} {'images/s':>9s} {'conv GFLOP':>11s} {'GFLOP/s':>8s}  min-max s"
     )
     for batch_size in (int(b) for b in _BATCH_SIZES.value):
-        spec = model.ModelSpec(
-            decoder_kind=_DECODER_KIND.value, conv_impl=_CONV_IMPL.value, pool_impl=_POOL_IMPL.value,
-            conv_chunk_size=_CHUNK.value,
-        )  # fmt: skip
         r = time_train_step(batch_size, _SEQ_LEN.value, spec, _REPEATS.value)
         print(
             f"{r['batch']:6d} {r['compile_s']:10.1f} {r['step_s']:8.3f} {r['images_per_s']:9.1f} "
-            f"{r['gflop_per_step']:11.2f} {r['achieved_gflops']:8.1f}  {np.round(r['spread'], 3).tolist()}"
+            f"{r['conv_gflop_per_step']:11.2f} {r['achieved_gflops']:8.1f}  {np.round(r['spread'], 3).tolist()}"
         )
 
 

@@ -11,9 +11,10 @@ and for the model the inertia, momentum and energy plots) and prints a summary.
 
 import os
 
-# The same XLA CPU flag as experiments.run (BUILD_NOTES.md, "speed").
-if not os.environ.get("SO3JAX_NO_YNN") and "ynn_fusion_type" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type=dot").strip()
+from experiments import xla_cpu
+
+# The same XLA CPU flags as experiments.run, before jax is imported.
+xla_cpu.add_training_flags()
 
 from absl import app, flags, logging  # noqa: E402
 

@@ -16,14 +16,12 @@ batch is split over every device of every host.
 """
 
 import json
-import os
 import pathlib
 
-# XLA reads its flags once, when jax is first imported. YNN fusion of dots made the CPU
-# train step 1.22-1.25x faster (BUILD_NOTES.md, "Model and training: speed"); it is a
-# CPU-backend flag and an experimental one, so SO3JAX_NO_YNN=1 leaves it out.
-if not os.environ.get("SO3JAX_NO_YNN") and "ynn_fusion_type" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type=dot").strip()
+from experiments import xla_cpu
+
+# Before jax is imported: XLA reads its flags once (experiments/xla_cpu.py).
+xla_cpu.add_training_flags()
 
 import jax  # noqa: E402
 from absl import app, flags, logging  # noqa: E402

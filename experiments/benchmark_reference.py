@@ -1,0 +1,198 @@
+"""so3jax's train step against the paper's public PyTorch code, side by side: images/s and their ratio.
+
+    python -m experiments.benchmark_reference --reference=PATH/TO/LearningSO3fromImages \
+        --torch_python=PATH/TO/TORCH_ENV/bin/python [--shapes=256x10,32x5] [--rounds=5] [--steps=2]
+
+A benchmark, not a test, and nothing in the suite needs its inputs. ``--reference`` is a
+checkout of the paper's public code (github.com/jjmason687/LearningSO3fromImages) that
+you fetched; it is used as it is, never edited or installed. ``--torch_python`` is the
+interpreter of an environment of your own with a CPU build of torch and the packages the
+paper's modules import (numpy, scipy, matplotlib, pandas, plotly, tensorboard): torch
+never goes into so3jax's environment. That side runs in `experiments.reference_torch_worker`,
+whose docstring lists the import shim it needs and how it builds the paper's step
+(``scripts/train_devs_v2.py``: its model, ``devs_loss_plus_energy``, Adam and scheduler).
+
+This process is the JAX side: the train step that `experiments.run` builds on the
+default config (`experiments.benchmark_train_step.training_spec`: the fast CPU layers,
+chunking, and the XLA flags of `experiments.xla_cpu`). Both sides get the same uniform
+random windows of each shape ``BxT`` (batch x frames), written once to a temporary
+``.npy``, and are pinned to the same ``--threads`` cores (``sched_setaffinity`` before
+either starts, and ``torch.set_num_threads``). After compiling and two warm-up steps on
+each side, every round times ``--steps`` steps of each shape on one side then the other
+(the order alternates between rounds), so a change of machine load hits both. It prints
+per shape the median step and images/s (``B * T`` frames a step) of each side, the ratio
+of medians, and the median of the per-round ratios (the figure that load shifts least).
+"""
+
+import os
+import sys
+
+from experiments import xla_cpu
+
+
+def _pin_threads() -> int:
+    # Before jax starts its thread pools: they are sized from the cores this process may use.
+    threads = next((int(arg.split("=", 1)[1]) for arg in sys.argv if arg.startswith("--threads=")), 0)
+    cores = sorted(os.sched_getaffinity(0))
+    if threads > 0:
+        os.sched_setaffinity(0, cores[:threads])
+    return len(os.sched_getaffinity(0))
+
+
+_CORES = _pin_threads()
+xla_cpu.add_training_flags()
+
+import json  # noqa: E402
+import pathlib  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from absl import app, flags  # noqa: E402
+
+from experiments.benchmark_train_step import CompiledTrainStep, training_spec  # noqa: E402
+
+_REFERENCE = flags.DEFINE_string("reference", None, "checkout of the paper's public code", required=True)
+_TORCH_PYTHON = flags.DEFINE_string("torch_python", None, "python of an environment with CPU torch", required=True)
+_SHAPES = flags.DEFINE_list("shapes", ["256x10", "32x5"], "BATCHxFRAMES window batches to time")
+_ROUNDS = flags.DEFINE_integer("rounds", 5, "interleaved rounds")
+_STEPS = flags.DEFINE_integer("steps", 2, "timed steps a side, a shape and a round")
+_THREADS = flags.DEFINE_integer("threads", 0, "cores for both sides (0: every core this process may use)")
+_SEED = flags.DEFINE_integer("seed", 0, "seed of the random windows")
+
+WORKER = pathlib.Path(__file__).with_name("reference_torch_worker.py")
+
+
+def parse_shape(text: str) -> tuple[int, int]:
+    """``"256x10"`` -> ``(256, 10)``; raises `app.UsageError` naming ``--shapes`` otherwise."""
+    try:
+        batch, frames = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise app.UsageError(f"--shapes: {text!r} is not BATCHxFRAMES, e.g. 256x10") from None
+    if batch < 1 or frames < 3:
+        raise app.UsageError(f"--shapes: {text!r} needs a batch >= 1 and >= 3 frames")
+    return batch, frames
+
+
+def check_inputs() -> None:
+    """Names the flag and what to do when the checkout or the interpreter is not usable."""
+    script = pathlib.Path(_REFERENCE.value) / "scripts" / "train_devs_v2.py"
+    if not script.is_file():
+        raise app.UsageError(
+            f"--reference: {script} not found; pass the root of a checkout of jjmason687/LearningSO3fromImages"
+        )
+    python = pathlib.Path(_TORCH_PYTHON.value)
+    if not (python.is_file() and os.access(python, os.X_OK)):
+        raise app.UsageError(
+            f"--torch_python: {python} is not an executable; pass the python of a CPU-torch environment"
+        )
+
+
+class TorchWorker:
+    """The paper's side in a child process (`experiments.reference_torch_worker`)."""
+
+    def __init__(self, python: str, reference: str, threads: int):
+        self.process = subprocess.Popen(
+            [python, str(WORKER), f"--reference={reference}", f"--threads={threads}"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        self.info = self._reply()
+
+    def _reply(self) -> dict:
+        line = self.process.stdout.readline()
+        if not line:
+            raise SystemExit(
+                f"the torch worker exited (code {self.process.wait()}); its error is above. Check that "
+                f"--torch_python has torch, numpy, scipy, matplotlib, pandas, plotly and tensorboard"
+            )
+        return json.loads(line)
+
+    def request(self, **request) -> dict:
+        """Sends one request and waits for its reply."""
+        self.process.stdin.write(json.dumps(request) + "\n")
+        self.process.stdin.flush()
+        return self._reply()
+
+    def close(self) -> None:
+        """Asks the worker to exit and waits for it."""
+        if self.process.poll() is None:
+            self.process.stdin.write(json.dumps({"op": "exit"}) + "\n")
+            self.process.stdin.close()
+            self.process.wait()
+
+
+def report(shapes: list[tuple[int, int]], seconds: dict) -> None:
+    """Prints the medians, rates and ratios of the timed rounds."""
+    print(
+        f"{'shape':>8s} {'so3jax s':>9s} {'paper s':>9s} {'so3jax img/s':>13s} {'paper img/s':>12s}"
+        f" {'ratio':>6s} {'per-round ratio (median, min-max)':>34s}"
+    )
+    for batch, frames in shapes:
+        name = f"{batch}x{frames}"
+        jax_rounds, torch_rounds = seconds["so3jax"][name], seconds["paper"][name]
+        jax_s = statistics.median(t for r in jax_rounds for t in r)
+        torch_s = statistics.median(t for r in torch_rounds for t in r)
+        ratios = [statistics.median(t) / statistics.median(j) for j, t in zip(jax_rounds, torch_rounds, strict=True)]
+        images = batch * frames
+        print(
+            f"{name:>8s} {jax_s:9.3f} {torch_s:9.3f} {images / jax_s:13.1f} {images / torch_s:12.1f}"
+            f" {torch_s / jax_s:6.2f} {statistics.median(ratios):14.2f} ({min(ratios):.2f}-{max(ratios):.2f})"
+        )
+    print("ratio: so3jax images/s over the paper's (> 1: so3jax is faster).")
+
+
+def main(argv):
+    del argv
+    check_inputs()
+    shapes = [parse_shape(text) for text in _SHAPES.value]
+    spec = training_spec()
+    load_before = os.getloadavg()
+    worker = TorchWorker(_TORCH_PYTHON.value, _REFERENCE.value, _CORES)
+    try:
+        print(
+            f"so3jax: jax {jax.__version__}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, conv {spec.conv_impl}, "
+            f"pool {spec.pool_impl}, chunk {spec.conv_chunk_size}, decoder {spec.decoder_kind}; "
+            f"paper: torch {worker.info['torch']}, {worker.info['threads']} threads; {_CORES} cores each"
+        )
+        for shim in worker.info["shims"]:
+            print(f"import shim: {shim}")
+        steps = {}
+        with tempfile.TemporaryDirectory() as tmp:
+            rng = np.random.default_rng(_SEED.value)
+            for batch, frames in shapes:
+                name = f"{batch}x{frames}"
+                windows = rng.uniform(size=(batch, frames, 28, 28, 3)).astype(np.float32)
+                np.save(f"{tmp}/{name}.npy", windows)
+                steps[name] = CompiledTrainStep(spec, jnp.asarray(windows))
+                jax_losses = [float(steps[name].step()["total"]) for _ in range(2)]
+                torch_losses = worker.request(op="setup", name=name, windows=f"{tmp}/{name}.npy", warmup=2)["losses"]
+                print(
+                    f"{name}: so3jax compiled in {steps[name].compile_seconds:.1f} s; warm-up losses "
+                    f"so3jax {np.round(jax_losses, 4).tolist()}, paper {np.format_float_scientific(torch_losses[-1], 3)}"
+                    " (different initial weights, inertia and dt handling: only the cost is compared)"
+                )
+        seconds = {"so3jax": {}, "paper": {}}
+        for index in range(_ROUNDS.value):
+            for batch, frames in shapes:
+                name = f"{batch}x{frames}"
+                sides = ["so3jax", "paper"] if index % 2 == 0 else ["paper", "so3jax"]
+                for side in sides:
+                    if side == "so3jax":
+                        timed = steps[name].time_steps(_STEPS.value)
+                    else:
+                        timed = worker.request(op="time", name=name, steps=_STEPS.value)["seconds"]
+                    seconds[side].setdefault(name, []).append(timed)
+    finally:
+        worker.close()
+    print(
+        f"{_ROUNDS.value} rounds x {_STEPS.value} steps a side and shape; load average (1 min) "
+        f"{load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after, on {os.cpu_count()} CPUs"
+    )
+    report(shapes, seconds)
+
+
+if __name__ == "__main__":
+    app.run(main)
