@@ -10,6 +10,7 @@ CPU-backend flag and an experimental one, so ``SO3JAX_NO_YNN=1`` leaves it out.
 import os
 
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type=dot"
+TRAINING_FLAGS = YNN_FLAG
 
 
 def add_training_flags() -> str:
@@ -20,5 +21,5 @@ def add_training_flags() -> str:
     """
     flags = os.environ.get("XLA_FLAGS", "")
     if not os.environ.get("SO3JAX_NO_YNN") and "ynn_fusion_type" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} {YNN_FLAG}".strip()
+        os.environ["XLA_FLAGS"] = f"{flags} {TRAINING_FLAGS}".strip()
     return os.environ.get("XLA_FLAGS", "")

@@ -1,0 +1,134 @@
+"""Train-step variants (XLA flags, layer implementations, chunk sizes) timed in interleaved rounds.
+
+    python -m experiments.benchmark_variants --shape=256x10 --rounds=4 --steps=2 \
+        --variant="training" \
+        --variant="ynn conv;xla_flags=--xla_cpu_experimental_ynn_fusion_type=dot,individual_convolution;conv_impl=xla"
+
+A benchmark, not a test. Each ``--variant`` is ``LABEL[;KEY=VALUE...]`` with keys
+``xla_flags`` (the whole ``XLA_FLAGS`` of that variant; without it, `experiments.xla_cpu`'s
+training flags), ``conv_impl``, ``pool_impl``, ``chunk`` (``config.model`` fields; without
+them, the training defaults) and ``decoder`` (``config.model.decoder_kind``). XLA reads
+its flags once a process, so every variant is a child process that compiles the training
+step of `experiments.benchmark_train_step.training_spec` on the same random windows and
+waits; each round then asks every child in turn (the order rotates) for ``--steps`` timed
+steps, so a change of load on a shared machine hits every variant alike. Printed per
+variant: median step, images/s, speed over the first variant (median of the per-round
+ratios), and the largest relative difference of its first step's loss terms and gradient
+norm from the first variant's (the same mathematics up to float rounding).
+"""
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+
+from absl import app, flags
+
+_SHAPE = flags.DEFINE_string("shape", "256x10", "BATCHxFRAMES of the windows")
+_VARIANTS = flags.DEFINE_multi_string("variant", ["training"], "LABEL[;KEY=VALUE...] (module docstring)")
+_ROUNDS = flags.DEFINE_integer("rounds", 4, "interleaved rounds")
+_STEPS = flags.DEFINE_integer("steps", 2, "timed steps a variant and round")
+_WORKER = flags.DEFINE_string("worker", "", "internal: run as the child of this JSON variant")
+
+_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder")
+
+
+def parse_variant(text: str) -> dict:
+    """``"LABEL;key=value;..."`` -> ``{"label": LABEL, key: value}``; a usage error names a bad key."""
+    label, *fields = text.split(";")
+    variant = {"label": label.strip() or "unnamed"}
+    for field in fields:
+        key, sep, value = field.partition("=")
+        if not sep or key.strip() not in _KEYS:
+            raise app.UsageError(f"--variant {text!r}: {field!r} is not KEY=VALUE with KEY one of {_KEYS}")
+        variant[key.strip()] = value.strip()
+    return variant
+
+
+def parse_shape(text: str) -> tuple[int, int]:
+    """``"256x10"`` -> ``(256, 10)``; a usage error names ``--shape`` otherwise."""
+    try:
+        batch, frames = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise app.UsageError(f"--shape: {text!r} is not BATCHxFRAMES, e.g. 256x10") from None
+    if batch < 1 or frames < 3:
+        raise app.UsageError(f"--shape: {text!r} needs a batch >= 1 and >= 3 frames")
+    return batch, frames
+
+
+def worker(variant: dict, batch: int, frames: int) -> None:
+    """The child: compiles the step, reports its first metrics, then times steps on request."""
+    from experiments import xla_cpu
+
+    xla_cpu.add_training_flags()
+    import jax
+    import numpy as np
+
+    from experiments.benchmark_train_step import CompiledTrainStep, training_spec
+
+    spec = training_spec(
+        decoder_kind=variant.get("decoder", "mirror"), conv_impl=variant.get("conv_impl", "auto"),
+        pool_impl=variant.get("pool_impl", "auto"), conv_chunk_size=int(variant.get("chunk", -1)),
+    )  # fmt: skip
+    windows = np.random.default_rng(0).uniform(size=(batch, frames, 28, 28, 3)).astype(np.float32)
+    step = CompiledTrainStep(spec, jax.numpy.asarray(windows))
+    metrics = jax.device_get(step.step())
+    step.step()
+    first = {name: float(metrics[name]) for name in ("total", "ae", "dyn", "latent_rotation", "grad_norm")}
+    print(json.dumps({"metrics": first, "xla_flags": os.environ.get("XLA_FLAGS", ""), "spec": str(spec)}), flush=True)
+    for line in sys.stdin:
+        print(json.dumps(step.time_steps(int(line))), flush=True)
+
+
+def main(argv):
+    del argv
+    batch, frames = parse_shape(_SHAPE.value)
+    if _WORKER.value:
+        worker(json.loads(_WORKER.value), batch, frames)
+        return
+    variants = [parse_variant(text) for text in _VARIANTS.value]
+    children = []
+    for variant in variants:
+        env = dict(os.environ)
+        if "xla_flags" in variant:
+            env["XLA_FLAGS"], env["SO3JAX_NO_YNN"] = variant["xla_flags"], "1"
+        argv = [sys.executable, "-m", "experiments.benchmark_variants", f"--shape={_SHAPE.value}"]
+        argv.append(f"--worker={json.dumps(variant)}")
+        process = subprocess.Popen(argv, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        info = json.loads(process.stdout.readline())  # one compile at a time: no contention between them
+        children.append((variant, process, info))
+        print(f"{variant['label']}: XLA_FLAGS={info['xla_flags']!r}; {info['spec']}", flush=True)
+    seconds = [[] for _ in children]
+    for index in range(_ROUNDS.value):
+        order = list(range(len(children)))
+        order = order[index % len(order) :] + order[: index % len(order)]
+        for i in order:
+            _, process, _ = children[i]
+            process.stdin.write(f"{_STEPS.value}\n")
+            process.stdin.flush()
+            seconds[i].append(json.loads(process.stdout.readline()))
+    for _, process, _ in children:
+        process.stdin.close()
+        process.wait()
+    import jax  # only for the version: the parent compiles nothing
+
+    print(
+        f"jax {jax.__version__}, shape {_SHAPE.value}, {_ROUNDS.value} rounds x {_STEPS.value} steps, "
+        f"load average (1 min) {os.getloadavg()[0]:.1f} at the end, {os.cpu_count()} CPUs"
+    )
+    print(f"{'variant':40s} {'step s':>8s} {'img/s':>8s} {'x first':>8s} {'max rel. diff of metrics':>25s}")
+    base_metrics = children[0][2]["metrics"]
+    for (variant, _, info), rounds in zip(children, seconds, strict=True):
+        median = statistics.median(t for r in rounds for t in r)
+        speedup = statistics.median(
+            statistics.median(b) / statistics.median(r) for b, r in zip(seconds[0], rounds, strict=True)
+        )
+        diff = max(
+            abs(info["metrics"][k] - v) / max(abs(v), 1e-30) for k, v in base_metrics.items() if v == v
+        )  # fmt: skip
+        print(f"{variant['label']:40s} {median:8.3f} {batch * frames / median:8.1f} {speedup:8.2f} {diff:25.2e}")
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,114 @@
+"""Where the training step's time goes: XLA's CPU thunks per layer, forward and backward.
+
+    python -m experiments.profile_train_step [--shape=256x10] [--steps=2] [--top=30] \
+        [--conv_impl=auto --pool_impl=auto --conv_chunk_size=-1]
+
+A benchmark, not a test. It compiles the step that training runs
+(`experiments.benchmark_train_step.training_spec`, the XLA flags of `experiments.xla_cpu`),
+warms it up, traces ``--steps`` steps with `jax.profiler` and reads the trace back: every
+thunk XLA's CPU runtime executed, by HLO instruction. Each instruction is attributed
+through its ``op_name`` metadata to a layer (``Encoder/block_0/Conv3x3_1``,
+``Decoder/BatchNorm_2``, ``dynamics`` for the ODE solve, ``rest`` for the loss,
+optimiser and glue) and a direction (``bwd`` under JAX's transpose, else ``fwd``). Times
+are thread-seconds (summed over XLA's worker threads) a step; ``share`` is of the total.
+"""
+
+import collections
+import glob
+import re
+import tempfile
+
+from experiments import xla_cpu
+
+xla_cpu.add_training_flags()  # before jax is imported, as experiments.run
+
+import jax  # noqa: E402
+from absl import app, flags  # noqa: E402
+
+from experiments.benchmark_train_step import CompiledTrainStep, training_spec  # noqa: E402
+
+_SHAPE = flags.DEFINE_string("shape", "256x10", "BATCHxFRAMES of the windows")
+_STEPS = flags.DEFINE_integer("steps", 2, "traced steps")
+_TOP = flags.DEFINE_integer("top", 30, "rows of the per-layer table")
+_CONV_IMPL = flags.DEFINE_enum("conv_impl", "auto", ["auto", "xla", "matmul_vjp"], "config.model.conv_impl")
+_POOL_IMPL = flags.DEFINE_enum("pool_impl", "auto", ["auto", "xla", "mask_vjp"], "config.model.pool_impl")
+_CHUNK = flags.DEFINE_integer("conv_chunk_size", -1, "config.model.conv_chunk_size (-1: the training default)")
+
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*\S+.*?\s([\w\-]+)\(")
+_OP_NAME = re.compile(r'op_name="([^"]*)"')
+_LAYER_PART = re.compile(r"^(block_\d+|Conv3x3_\d+|BatchNorm_\d+|Dense_\d+|MaxPool2x2_\d+|jit\(elu\)|rays)$")
+_CONTAINERS = {"while", "call", "conditional", "async-start", "async-done"}
+
+
+def layer_of(op_name: str) -> tuple[str, str]:
+    """``(layer, "fwd" | "bwd")`` of an HLO instruction's ``op_name`` metadata."""
+    direction = "bwd" if "transpose(" in op_name else "fwd"
+    if "diffeqsolve" in op_name:
+        return "dynamics", direction
+    match = re.search(r"(Encoder|Decoder)\)*/(.*)", op_name)
+    if not match:
+        return "rest", direction
+    parts = [part.replace("jit(elu)", "elu") for part in match.group(2).split("/") if _LAYER_PART.match(part)]
+    return "/".join([match.group(1), *parts]), direction
+
+
+def instruction_layers(hlo_text: str) -> dict[str, tuple[str, str] | None]:
+    """HLO instruction name -> its layer and direction, or None for a container (while, call)."""
+    layers = {}
+    for line in hlo_text.splitlines():
+        match = _INSTRUCTION.match(line)
+        if not match:
+            continue
+        name, opcode = match.groups()
+        op_name = _OP_NAME.search(line)
+        layers[name] = None if opcode in _CONTAINERS else layer_of(op_name.group(1) if op_name else "")
+    return layers
+
+
+def thunk_seconds(trace_dir: str, layers: dict) -> dict[tuple[str, str], float]:
+    """Summed thunk durations of a trace, by (layer, direction)."""
+    path = sorted(glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True))[-1]
+    totals = collections.defaultdict(float)
+    for plane in jax.profiler.ProfileData.from_file(path).planes:
+        for line in plane.lines:
+            if line.name == "python":
+                continue
+            for event in line.events:
+                key = layers.get(event.name)
+                if key is not None:
+                    totals[key] += event.duration_ns * 1e-9
+    return totals
+
+
+def main(argv):
+    del argv
+    batch, frames = (int(part) for part in _SHAPE.value.lower().split("x"))
+    spec = training_spec(conv_impl=_CONV_IMPL.value, pool_impl=_POOL_IMPL.value, conv_chunk_size=_CHUNK.value)
+    step = CompiledTrainStep(spec, jax.random.uniform(jax.random.key(1), (batch, frames, 28, 28, 3)))
+    layers = instruction_layers(step.compiled.as_text())
+    for _ in range(2):
+        step.step()
+    with tempfile.TemporaryDirectory() as trace_dir:
+        with jax.profiler.trace(trace_dir):
+            wall = sum(step.time_steps(_STEPS.value)) / _STEPS.value
+        totals = {key: seconds / _STEPS.value for key, seconds in thunk_seconds(trace_dir, layers).items()}
+    total = sum(totals.values())
+    print(
+        f"jax {jax.__version__}, shape {_SHAPE.value}, conv {spec.conv_impl}, pool {spec.pool_impl}, "
+        f"chunk {spec.conv_chunk_size}; wall {wall:.3f} s a step (traced), thunks {total:.3f} thread-s a step"
+    )
+    by_layer = collections.defaultdict(dict)
+    for (layer, direction), seconds in totals.items():
+        by_layer[layer][direction] = seconds
+    rows = sorted(by_layer.items(), key=lambda item: -sum(item[1].values()))
+    print(f"{'layer':40s} {'fwd s':>8s} {'bwd s':>8s} {'share':>6s}")
+    for layer, seconds in rows[: _TOP.value]:
+        fwd, bwd = seconds.get("fwd", 0.0), seconds.get("bwd", 0.0)
+        print(f"{layer:40s} {fwd:8.3f} {bwd:8.3f} {(fwd + bwd) / total:6.1%}")
+    for network in ("Encoder", "Decoder", "dynamics", "rest"):
+        part = sum(s for (layer, _), s in totals.items() if layer.split("/")[0] == network)
+        print(f"{network}: {part:.3f} thread-s ({part / total:.1%})")
+
+
+if __name__ == "__main__":
+    app.run(main)
