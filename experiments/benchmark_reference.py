@@ -13,7 +13,7 @@ whose docstring lists the import shim it needs and how it builds the paper's ste
 (``scripts/train_devs_v2.py``: its model, ``devs_loss_plus_energy``, Adam and scheduler).
 
 This process is the JAX side: the train step that `experiments.run` builds on the
-default config (`experiments.benchmark_train_step.training_spec`: the fast CPU layers,
+default config (`experiments.train_step_timing.training_spec`: the fast CPU layers,
 chunking, and the XLA flags of `experiments.xla_cpu`). Both sides get the same uniform
 random windows of each shape ``BxT`` (batch x frames), written once to a temporary
 ``.npy``, and are pinned to the same ``--threads`` cores (``sched_setaffinity`` before
@@ -53,7 +53,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
-from experiments.benchmark_train_step import CompiledTrainStep, training_spec  # noqa: E402
+from experiments.train_step_timing import CompiledTrainStep, training_spec  # noqa: E402
 
 _REFERENCE = flags.DEFINE_string("reference", None, "checkout of the paper's public code", required=True)
 _TORCH_PYTHON = flags.DEFINE_string("torch_python", None, "python of an environment with CPU torch", required=True)

@@ -7,9 +7,11 @@
 A benchmark, not a test. Each ``--variant`` is ``LABEL[;KEY=VALUE...]`` with keys
 ``xla_flags`` (the whole ``XLA_FLAGS`` of that variant; without it, `experiments.xla_cpu`'s
 training flags), ``conv_impl``, ``pool_impl``, ``chunk`` (``config.model`` fields; without
-them, the training defaults) and ``decoder`` (``config.model.decoder_kind``). XLA reads
+them, the training defaults), ``decoder`` (``config.model.decoder_kind``) and ``tree`` (a
+checkout of another so3jax version, e.g. a ``git worktree`` of the commit before a change,
+that the child runs from: before/after timings of the same step). XLA reads
 its flags once a process, so every variant is a child process that compiles the training
-step of `experiments.benchmark_train_step.training_spec` on the same random windows and
+step of `experiments.train_step_timing.training_spec` on the same random windows and
 waits; each round then asks every child in turn (the order rotates) for ``--steps`` timed
 steps, so a change of load on a shared machine hits every variant alike. Printed per
 variant: median step, images/s, speed over the first variant (median of the per-round
@@ -31,7 +33,7 @@ _ROUNDS = flags.DEFINE_integer("rounds", 4, "interleaved rounds")
 _STEPS = flags.DEFINE_integer("steps", 2, "timed steps a variant and round")
 _WORKER = flags.DEFINE_string("worker", "", "internal: run as the child of this JSON variant")
 
-_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder")
+_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder", "tree")
 
 
 def parse_variant(text: str) -> dict:
@@ -65,7 +67,7 @@ def worker(variant: dict, batch: int, frames: int) -> None:
     import jax
     import numpy as np
 
-    from experiments.benchmark_train_step import CompiledTrainStep, training_spec
+    from experiments.train_step_timing import CompiledTrainStep, training_spec
 
     spec = training_spec(
         decoder_kind=variant.get("decoder", "mirror"), conv_impl=variant.get("conv_impl", "auto"),
@@ -95,7 +97,14 @@ def main(argv):
             env["XLA_FLAGS"], env["SO3JAX_NO_YNN"] = variant["xla_flags"], "1"
         argv = [sys.executable, "-m", "experiments.benchmark_variants", f"--shape={_SHAPE.value}"]
         argv.append(f"--worker={json.dumps(variant)}")
-        process = subprocess.Popen(argv, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        cwd = variant.get("tree")
+        if cwd:
+            if not os.path.isfile(os.path.join(cwd, "so3jax", "train_step.py")):
+                raise app.UsageError(f"--variant {variant['label']!r}: tree={cwd} is not an so3jax checkout")
+            env["PYTHONPATH"] = os.path.abspath(cwd)
+        process = subprocess.Popen(
+            argv, env=env, cwd=cwd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )  # fmt: skip
         info = json.loads(process.stdout.readline())  # one compile at a time: no contention between them
         children.append((variant, process, info))
         print(f"{variant['label']}: XLA_FLAGS={info['xla_flags']!r}; {info['spec']}", flush=True)

@@ -4,7 +4,7 @@
         [--conv_impl=auto --pool_impl=auto --conv_chunk_size=-1]
 
 A benchmark, not a test. It compiles the step that training runs
-(`experiments.benchmark_train_step.training_spec`, the XLA flags of `experiments.xla_cpu`),
+(`experiments.train_step_timing.training_spec`, the XLA flags of `experiments.xla_cpu`),
 warms it up, traces ``--steps`` steps with `jax.profiler` and reads the trace back: every
 thunk XLA's CPU runtime executed, by HLO instruction. Each instruction is attributed
 through its ``op_name`` metadata to a layer (``Encoder/block_0/Conv3x3_1``,
@@ -25,7 +25,7 @@ xla_cpu.add_training_flags()  # before jax is imported, as experiments.run
 import jax  # noqa: E402
 from absl import app, flags  # noqa: E402
 
-from experiments.benchmark_train_step import CompiledTrainStep, training_spec  # noqa: E402
+from experiments.train_step_timing import CompiledTrainStep, training_spec  # noqa: E402
 
 _SHAPE = flags.DEFINE_string("shape", "256x10", "BATCHxFRAMES of the windows")
 _STEPS = flags.DEFINE_integer("steps", 2, "traced steps")
