@@ -10,8 +10,10 @@ computed:
   backward. JAX's own conv transpose rules hand XLA's CPU backend convolutions (kernel
   gradients, padded input gradients) that it runs far below its matmul rate; here the
   kernel gradient is nine matrix products, one per kernel position,
-  `dK[i, j] = X_pad[:, i:i+Ho, j:j+Wo, :]^T dY`, and the input gradient is an ordinary
-  convolution of `dY` with the spatially flipped, in/out-swapped kernel.
+  `dK[i, j] = X_pad[:, i:i+Ho, j:j+Wo, :]^T dY`, or, where one side has at most
+  `_PATCH_CHANNELS` channels, a single product against that side's 3x3 patches; the input
+  gradient is an ordinary convolution of `dY` with the spatially flipped, in/out-swapped
+  kernel.
 - `"mask_vjp"` (max-pool): a reshape-max forward and a backward that routes each output's
   cotangent to the *first* maximum of its 2x2 window (row-major), which is exactly the
   convention of XLA's `select_and_scatter` used by `flax.linen.max_pool`.
@@ -70,18 +72,50 @@ def _conv_matmul_vjp_fwd(x, kernel, pad):
     return _xla_conv(x, kernel, pad), (x, kernel)
 
 
-def _conv_matmul_vjp_bwd(pad, residuals, dy):
-    x, kernel = residuals
-    x_padded = _pad_spatial(x, pad)
-    out_h, out_w, cin, cout = dy.shape[1], dy.shape[2], kernel.shape[2], kernel.shape[3]
+# At most this many channels on one side of a convolution, its kernel gradient is one
+# matrix product against that side's patches (BUILD_NOTES.md, "Fast CPU layers").
+_PATCH_CHANNELS = 4
+
+
+def _kernel_grad(x_padded: Images, dy: Images) -> Kernel3x3:
+    # dK[i, j, c, o] = sum_{n, h, w} x_pad[n, h + i, w + j, c] dy[n, h, w, o], contracting
+    # every pixel. XLA's CPU dots contract long, skinny operands slowly, so the layout is
+    # chosen by the channel counts (same sum, another order of float additions):
+    out_h, out_w, cin, cout = dy.shape[1], dy.shape[2], x_padded.shape[3], dy.shape[3]
+    if cin <= _PATCH_CHANNELS:
+        # few input channels: one product against the (pixels, 9 C_in) patches of x.
+        patches = jnp.stack(
+            [jnp.stack([x_padded[:, i : i + out_h, j : j + out_w, :] for j in range(3)], axis=-2) for i in range(3)],
+            axis=-3,
+        )
+        return (patches.reshape(-1, 9 * cin).T @ dy.reshape(-1, cout)).reshape(3, 3, cin, cout)
+    if cout <= _PATCH_CHANNELS:
+        # few output channels: the same sum over padded pixels h' = h + i, as one product
+        # of x_pad against the (padded pixels, 9 C_out) patches of dy, zero outside dy.
+        pad_h, pad_w = x_padded.shape[1], x_padded.shape[2]
+        dy_padded = _pad_spatial(dy, 2)
+        patches = jnp.stack(
+            [
+                jnp.stack([dy_padded[:, 2 - i : 2 - i + pad_h, 2 - j : 2 - j + pad_w, :] for j in range(3)], axis=-2)
+                for i in range(3)
+            ],
+            axis=-3,
+        )
+        product = x_padded.reshape(-1, cin).T @ patches.reshape(-1, 9 * cout)
+        return product.reshape(cin, 3, 3, cout).transpose(1, 2, 0, 3)
+    # otherwise nine products, one per kernel position.
     dy_rows = dy.reshape(-1, cout)
-    kernel_grad = jnp.stack(
+    return jnp.stack(
         [
             jnp.stack([x_padded[:, i : i + out_h, j : j + out_w, :].reshape(-1, cin).T @ dy_rows for j in range(3)])
             for i in range(3)
         ]
     )
-    return _input_grad(dy, kernel, pad), kernel_grad
+
+
+def _conv_matmul_vjp_bwd(pad, residuals, dy):
+    x, kernel = residuals
+    return _input_grad(dy, kernel, pad), _kernel_grad(_pad_spatial(x, pad), dy)
 
 
 _conv_matmul_vjp.defvjp(_conv_matmul_vjp_fwd, _conv_matmul_vjp_bwd)

@@ -19,7 +19,9 @@ CONV_IMPLS = ["xla", "matmul_vjp"]
 PADDINGS = ["VALID", "SAME", "FULL"]
 # (batch, height, width, in_channels, out_channels): batch 1 with one channel; odd sizes.
 # Few shapes on purpose: every new shape costs ~50 ms of XLA compilation per eager op.
-SHAPES = [(1, 5, 5, 1, 1), (2, 13, 27, 3, 4)]
+# The kernel gradient has three layouts by channel counts (layers._kernel_grad): few input
+# channels, few output channels, neither; each is here.
+SHAPES = [(1, 5, 5, 1, 1), (2, 13, 27, 3, 4), (2, 7, 6, 6, 2), (1, 6, 5, 6, 5)]
 
 
 def _normal(seed, shape, dtype=jnp.float32):
