@@ -30,6 +30,7 @@ from experiments.train_step_timing import CompiledTrainStep, training_spec  # no
 _SHAPE = flags.DEFINE_string("shape", "256x10", "BATCHxFRAMES of the windows")
 _STEPS = flags.DEFINE_integer("steps", 2, "traced steps")
 _TOP = flags.DEFINE_integer("top", 30, "rows of the per-layer table")
+_INSTRUCTIONS = flags.DEFINE_integer("instructions", 0, "also list this many costliest HLO instructions")
 _CONV_IMPL = flags.DEFINE_enum("conv_impl", "auto", ["auto", "xla", "matmul_vjp"], "config.model.conv_impl")
 _POOL_IMPL = flags.DEFINE_enum("pool_impl", "auto", ["auto", "xla", "mask_vjp"], "config.model.pool_impl")
 _CHUNK = flags.DEFINE_integer("conv_chunk_size", -1, "config.model.conv_chunk_size (-1: the training default)")
@@ -52,21 +53,22 @@ def layer_of(op_name: str) -> tuple[str, str]:
     return "/".join([match.group(1), *parts]), direction
 
 
-def instruction_layers(hlo_text: str) -> dict[str, tuple[str, str] | None]:
-    """HLO instruction name -> its layer and direction, or None for a container (while, call)."""
-    layers = {}
+def instruction_layers(hlo_text: str) -> tuple[dict[str, tuple[str, str] | None], dict[str, str]]:
+    """HLO instruction name -> its layer and direction (None for a container: while, call), and -> its op_name."""
+    layers, op_names = {}, {}
     for line in hlo_text.splitlines():
         match = _INSTRUCTION.match(line)
         if not match:
             continue
         name, opcode = match.groups()
         op_name = _OP_NAME.search(line)
+        op_names[name] = f"{opcode} {op_name.group(1) if op_name else ''}"
         layers[name] = None if opcode in _CONTAINERS else layer_of(op_name.group(1) if op_name else "")
-    return layers
+    return layers, op_names
 
 
-def thunk_seconds(trace_dir: str, layers: dict) -> dict[tuple[str, str], float]:
-    """Summed thunk durations of a trace, by (layer, direction)."""
+def thunk_seconds(trace_dir: str, layers: dict) -> dict[str, float]:
+    """Summed thunk durations of a trace, by HLO instruction (containers left out)."""
     path = sorted(glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True))[-1]
     totals = collections.defaultdict(float)
     for plane in jax.profiler.ProfileData.from_file(path).planes:
@@ -74,9 +76,8 @@ def thunk_seconds(trace_dir: str, layers: dict) -> dict[tuple[str, str], float]:
             if line.name == "python":
                 continue
             for event in line.events:
-                key = layers.get(event.name)
-                if key is not None:
-                    totals[key] += event.duration_ns * 1e-9
+                if layers.get(event.name) is not None:
+                    totals[event.name] += event.duration_ns * 1e-9
     return totals
 
 
@@ -85,13 +86,16 @@ def main(argv):
     batch, frames = (int(part) for part in _SHAPE.value.lower().split("x"))
     spec = training_spec(conv_impl=_CONV_IMPL.value, pool_impl=_POOL_IMPL.value, conv_chunk_size=_CHUNK.value)
     step = CompiledTrainStep(spec, jax.random.uniform(jax.random.key(1), (batch, frames, 28, 28, 3)))
-    layers = instruction_layers(step.compiled.as_text())
+    layers, op_names = instruction_layers(step.compiled.as_text())
     for _ in range(2):
         step.step()
     with tempfile.TemporaryDirectory() as trace_dir:
         with jax.profiler.trace(trace_dir):
             wall = sum(step.time_steps(_STEPS.value)) / _STEPS.value
-        totals = {key: seconds / _STEPS.value for key, seconds in thunk_seconds(trace_dir, layers).items()}
+        by_instruction = {name: seconds / _STEPS.value for name, seconds in thunk_seconds(trace_dir, layers).items()}
+    totals = collections.defaultdict(float)
+    for name, seconds in by_instruction.items():
+        totals[layers[name]] += seconds
     total = sum(totals.values())
     print(
         f"jax {jax.__version__}, shape {_SHAPE.value}, conv {spec.conv_impl}, pool {spec.pool_impl}, "
@@ -108,6 +112,9 @@ def main(argv):
     for network in ("Encoder", "Decoder", "dynamics", "rest"):
         part = sum(s for (layer, _), s in totals.items() if layer.split("/")[0] == network)
         print(f"{network}: {part:.3f} thread-s ({part / total:.1%})")
+    costliest = sorted(by_instruction.items(), key=lambda item: -item[1])[: _INSTRUCTIONS.value]
+    for name, seconds in costliest:
+        print(f"{seconds:8.3f} s {name:28s} {op_names[name][-110:]}")
 
 
 if __name__ == "__main__":
