@@ -96,6 +96,8 @@ class _EncoderBlock(nn.Module):
 class _MirrorDecoderBlock(nn.Module):
     """upsample, ELU, FULL conv, ELU, FULL conv: the mirror of `_EncoderBlock`, per-example.
 
+    (The first ELU is applied before the upsampling, which gives the same values.)
+
     A stride-1 VALID transposed 3x3 convolution is a VALID convolution of the input
     padded by 2 ("FULL"): same function class, faster gradients on CPU. Given
     ``(x, mask)`` instead of ``x`` it max-unpools: the upsampled values are kept only at
@@ -108,8 +110,10 @@ class _MirrorDecoderBlock(nn.Module):
     @nn.compact
     def __call__(self, carry, inputs):
         x, mask = inputs if isinstance(inputs, tuple) else (inputs, None)
-        x = _upsample_nearest_2x(x)
-        x = nn.elu(x if mask is None else x * mask)
+        # elu(up(x) * mask) = up(elu(x)) * mask, since ELU is elementwise, upsampling copies
+        # and elu(0) = 0: the same values, with ELU on a quarter of the pixels.
+        x = _upsample_nearest_2x(nn.elu(x))
+        x = x if mask is None else x * mask
         x = nn.elu(Conv3x3(self.features[0], "FULL", impl=self.conv_impl)(x))
         return carry, Conv3x3(self.features[1], "FULL", impl=self.conv_impl)(x)
 

@@ -228,6 +228,38 @@ def test_pool_masks_are_one_hot_per_window_and_unpool_the_encoders_maxima():
         np.testing.assert_array_equal(windows.sum(axis=(2, 4)), 1.0)
 
 
+@pytest.mark.parametrize("with_mask", [False, True])
+def test_mirror_decoder_block_is_upsample_then_elu_then_the_two_full_convolutions(with_mask):
+    # The paper's order, written out with lax: the block applies its first ELU before the
+    # upsampling (a quarter of the pixels), which must give the same values and gradients.
+    x = jax.random.normal(jax.random.key(0), (2, 4, 4, 5))
+    mask = (jax.random.uniform(jax.random.key(1), (2, 8, 8, 5)) > 0.5).astype(jnp.float32)
+    inputs = (x, mask) if with_mask else x
+    block = networks._MirrorDecoderBlock(features=(6, 3), conv_impl="matmul_vjp")
+    params = block.init(jax.random.key(2), None, inputs)["params"]
+
+    def reference(params, x):
+        def full_conv(h, p):
+            dn = ("NHWC", "HWIO", "NHWC")
+            return (
+                jax.lax.conv_general_dilated(h, p["kernel"], (1, 1), ((2, 2), (2, 2)), dimension_numbers=dn) + p["bias"]
+            )
+
+        h = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+        h = jax.nn.elu(h * mask if with_mask else h)
+        return full_conv(jax.nn.elu(full_conv(h, params["Conv3x3_0"])), params["Conv3x3_1"])
+
+    def output(params, x):
+        return block.apply({"params": params}, None, (x, mask) if with_mask else x)[1]
+
+    np.testing.assert_allclose(output(params, x), reference(params, x), rtol=1e-5, atol=1e-6)
+    cotangent = jax.random.normal(jax.random.key(3), (2, 12, 12, 3))
+    got = jax.grad(lambda p, x: jnp.sum(output(p, x) * cotangent), argnums=(0, 1))(params, x)
+    want = jax.grad(lambda p, x: jnp.sum(reference(p, x) * cotangent), argnums=(0, 1))(params, x)
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5 * float(np.abs(w).max()))
+
+
 @pytest.mark.parametrize("dynamics", ["lstm", "neural_ode"])
 def test_baselines_use_the_latent_mse_and_the_model_its_three_latent_terms(dynamics):
     frames = jax.random.uniform(jax.random.key(1), (2, 4, 28, 28, 3))
