@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 PY := $(VENV)/bin/python
 WORKDIR ?= runs/quickstart
 
-.PHONY: setup run demo test lint bench clean
+.PHONY: setup run demo test lint bench bench-reference clean
 
 setup: $(STAMP)
 
@@ -29,9 +29,14 @@ run: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m experiments.demo
 
+# The train step as training runs it: fast CPU layers, chunking, experiments/xla_cpu.py's flags.
 bench: $(STAMP)
 	$(PY) -m datagen.benchmark
 	$(PY) -m experiments.benchmark_train_step
+
+# Side by side with the paper's PyTorch step: REFERENCE=its checkout TORCH_PYTHON=a CPU-torch python.
+bench-reference: $(STAMP)
+	$(PY) -m experiments.benchmark_reference --reference="$(REFERENCE)" --torch_python="$(TORCH_PYTHON)"
 
 # One worker a core (at most 4), one test file a worker: module fixtures (the trained
 # workdir of test_evaluate.py) are built once, and the workers share the session's XLA
