@@ -245,7 +245,9 @@ def run_pose_init(
     stage = _load_arrays(cache_dir / "search.npz")
     if stage is None:
         tick = time.perf_counter()
-        found = pose_search.discover_poses(frames, camera, spec.search, key=search_key, show_progress=show_progress)
+        found = pose_search.discover_poses(
+            frames, camera, spec.search, key=search_key, show_progress=show_progress, log=log
+        )
         stage = {"rotations": found.rotations, "fit_mse": found.fit_mse, **_body_arrays(found.body)}
         _save_arrays(cache_dir / "search.npz", **stage)
         finish("search", time.perf_counter() - tick, trajectories=searched, fit_mse=float(found.fit_mse[-1]))

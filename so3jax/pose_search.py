@@ -205,19 +205,18 @@ class PoseSearch:
         return self.paths(small.reshape(*small.shape[:2], -1), self.templates(body))
 
 
-def assignment_mse(search: PoseSearch, body: splats.SplatBody, frames: jax.Array, scored: jax.Array) -> float:
-    """Full-resolution pixel MSE of ``scored`` frames against the body at their E-step poses.
+def assignment_mse(search: PoseSearch, body: splats.SplatBody, frames: jax.Array, stride: int) -> float:
+    """Full-resolution pixel MSE of every ``stride``-th frame against the body at its E-step pose.
 
     Args:
       search: the jitted EM pieces.
       body: the splat body.
       frames: ``(N, T, H, W, 3)`` all frames (the E-step needs whole trajectories).
-      scored: ``(n, H, W, 3)`` the frames scored, every k-th of the flattened ``frames``.
+      stride: score frames ``0, stride, 2 stride, ...`` of the flattened ``frames``.
     """
-    flat = frames.reshape(-1, *frames.shape[2:])
-    step = max(1, flat.shape[0] // scored.shape[0])
-    rotations = search.grid_rotations[search.assign(body, frames).reshape(-1)][::step][: scored.shape[0]]
-    return float(body_loss(body, scored, rotations, search.camera))
+    flat = frames.reshape(-1, *frames.shape[2:])[::stride]
+    rotations = search.grid_rotations[search.assign(body, frames).reshape(-1)][::stride]
+    return float(body_loss(body, flat, rotations, search.camera))
 
 
 def discover_poses(
@@ -228,6 +227,7 @@ def discover_poses(
     key: jax.Array,
     monitor: Callable[[int, np.ndarray], None] | None = None,
     show_progress: bool = True,
+    log: Callable[[str], None] | None = None,
 ) -> PoseSearchResult:
     """Hard EM from a random splat cloud (module docstring).
 
@@ -239,6 +239,7 @@ def discover_poses(
       monitor: called after every E-step with the round and the ``(N, T, 3, 3)``
         rotations assigned, e.g. to log a diagnostic; it cannot change the search.
       show_progress: progress bar over rounds.
+      log: called with one line per restart (its score).
 
     Returns:
       The `PoseSearchResult`.
@@ -247,7 +248,7 @@ def discover_poses(
     num_trajectories, num_frames = frames.shape[:2]
     search = PoseSearch(spec, camera, frames.shape[2])
     flat_frames = frames.reshape(-1, *frames.shape[2:])
-    scored = flat_frames[:: max(1, len(flat_frames) // 256)]
+    stride = max(1, len(flat_frames) // 256)
 
     def run_rounds(body, opt_state, rounds, loop_key, fit, first_round):
         for offset in range(rounds):
@@ -274,7 +275,9 @@ def discover_poses(
         body = splats.init_splat_body(spec.num_splats, key=init_key, extent=spec.init_extent, size=spec.init_size)
         opt_state, fit = search.optimizer.init(body), []
         body, opt_state = run_rounds(body, opt_state, probe, loop_key, fit, 0)
-        score = assignment_mse(search, body, frames, scored) if restarts > 1 else 0.0
+        score = assignment_mse(search, body, frames, stride) if restarts > 1 else 0.0
+        if log is not None and restarts > 1:
+            log(f"pose search: start {restart} fits the frames at its poses to MSE {score:.5f} after {probe} rounds")
         starts.append((score, restart, body, opt_state, loop_key, fit))
     _, _, body, opt_state, loop_key, fit = min(starts, key=lambda start: (start[0], start[1]))
     body, opt_state = run_rounds(body, opt_state, spec.rounds - probe, loop_key, fit, probe)

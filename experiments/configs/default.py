@@ -110,10 +110,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.pose_init.grid_size = 4608  # super-Fibonacci SO(3) grid (0.13 rad to the nearest point)
     config.pose_init.num_neighbours = 32  # transitions a grid point allows in the Viterbi path
     config.pose_init.num_splats = 128
-    config.pose_init.search_rounds = 16
+    config.pose_init.search_rounds = 20
     # Independent random starts of the EM, each run pose_restart_rounds rounds; the one
     # whose body best fits the frames at its poses goes on (so3jax.pose_search.SearchSpec).
-    config.pose_init.search_restarts = 2
+    config.pose_init.search_restarts = 3
     config.pose_init.search_restart_rounds = 6
     config.pose_init.smoothness_weight = 20.0  # x squared transition angle, against 1e3 x MSE
     config.pose_init.refine_steps = 600  # photometric refinement of trajectories, J and splats
