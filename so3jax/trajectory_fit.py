@@ -12,7 +12,7 @@ rollouts (`so3jax.dynamics.rollout`, time in frames) match them::
 ``|R_a - R_b|_F^2 / 2 = 2 (1 - cos theta)`` is the squared angle for small angles; the
 Cauchy ``rho`` keeps a frame the search got wrong from pulling the fit. ``J`` is
 normalised to unit trace: Euler's equation for ``Omega`` is unchanged by ``J -> c J``,
-so only the normalised moments and the axes are identifiable (PAPER_NOTES.md).
+so only the normalised moments and the axes are identifiable (BUILD_NOTES.md, "The paper's errata").
 
 Six numbers a trajectory and five for ``J`` explain a hundred frames, so the fitted
 rotations are the observed ones with the grid's quantisation and the search's outliers

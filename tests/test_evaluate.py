@@ -152,6 +152,7 @@ def test_every_figure_is_a_valid_non_empty_image(evaluated_workdir):
         "inertia",
         "momentum",
         "energy",
+        "principal_axes",
     }
     assert set(written) == expected
     for name, relative in written.items():
