@@ -9,7 +9,8 @@
 #
 #   RUNS_DIR     default runs/cpu; the run of dataset D and method M is RUNS_DIR/D/M
 #   --datasets   of uniform_prism uniform_cube nu_prism nu_cube (default: all four)
-#   --methods    of model lstm neural_ode no_dyn leaky_decoder (default: all five)
+#   --methods    of model lstm neural_ode no_dyn leaky_decoder pose (default: the first five;
+#                pose is the pose-first method of experiments/configs/pose.py, ~30-60 min a run)
 #   --steps      training steps of every run (default: cpu.py's 2000)
 #   --jobs       runs trained at a time, each logging to RUNS_DIR/D/M.log (default 1). The
 #                runs are independent and deterministic, so only the wall time changes; on
@@ -46,8 +47,9 @@ PY=${PY:-.venv/bin/python}
 config_for() {  # method dataset -> config argument
   case $1 in
     model) echo "experiments/configs/cpu.py:$2" ;;
+    pose) echo "experiments/configs/pose.py:$2" ;;
     lstm | neural_ode | no_dyn | leaky_decoder) echo "experiments/configs/$1.py:cpu/$2" ;;
-    *) echo "unknown method '$1' (model, lstm, neural_ode, no_dyn, leaky_decoder)" >&2; exit 2 ;;
+    *) echo "unknown method '$1' (model, lstm, neural_ode, no_dyn, leaky_decoder, pose)" >&2; exit 2 ;;
   esac
 }
 run_one() {  # method dataset workdir
