@@ -7,6 +7,10 @@ Modules:
   data      dataset format and checked loader (load_dataset)
   model     encoder -> SO(3) -> Lie-Poisson rollout -> decoder, as pure functions
   train     the training loop (the one place a ConfigDict is read)
+  splats, so3_grid, pose_search, trajectory_fit, augment, pose_init
+            pose-first training: a splat body, an SO(3) grid, the EM pose search with a
+            Viterbi path, rigid-body trajectory and J fits, the camera-roll symmetry, and
+            the stages that start the model from the poses found
 """
 
 import os

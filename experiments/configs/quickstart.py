@@ -10,7 +10,7 @@ amortised on them for QUICKSTART_AMORTISE_STEPS steps, then QUICKSTART_STEPS ste
 paper's five losses at batch 32 x 10 frames. `make run` then evaluates the 30-step
 rollouts and writes the figures (figures/prediction_strip.png: truth above prediction;
 figures/splat_body.png: the body the search found). Time and figures on 2 CPU cores:
-README.md, "Quick start".
+README.md, "Two commands".
 """
 
 from experiments.configs import pose
