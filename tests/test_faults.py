@@ -38,6 +38,10 @@ from so3jax import checkpoints, train
 save = checkpoints.RunCheckpoints.save
 def save_or_die(self, step, state, **kwargs):
     if step == 8:
+        # Step 4's save is asynchronous: let it finish, so the kill lands on step 8's save
+        # alone whatever the machine's load (else the resume may find no checkpoint at all).
+        self.latest.wait_until_finished()
+        self.best.wait_until_finished()
         os.kill(os.getpid(), signal.SIGKILL)
     save(self, step, state, **kwargs)
 checkpoints.RunCheckpoints.save = save_or_die
