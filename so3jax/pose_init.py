@@ -279,11 +279,12 @@ def run_pose_init(
         rotations = [refined["rotations"]]
         if count > searched:
             search = pose_search.PoseSearch(spec.search, camera, train_images.shape[2])
-            grid_rotations = []
+            grid_rotations, templates = [], search.templates(body)
             chunk = 32
             for begin in tqdm(range(searched, count, chunk), desc="label", unit="chunk", disable=not show_progress):
                 block = jnp.asarray(train_images[begin : min(begin + chunk, count)], jnp.float32) / 255.0
-                grid_rotations.append(search.grid.rotations[np.asarray(search.assign(body, block))])
+                indices = search.assign(body, block, templates=templates)
+                grid_rotations.append(search.grid.rotations[np.asarray(indices)])
             observed = np.concatenate(grid_rotations).astype(np.float32)
             held = dataclasses.replace(spec.fit, fit_inertia=False)
             start = trajectory_fit.initial_params(observed, fitted_inertia)
@@ -303,8 +304,8 @@ def run_pose_init(
         variables, figures = amortise(
             spec, model_spec, variables, frames_flat, targets, key=amortise_key, show_progress=show_progress
         )
-        scale = 1.0 / float(np.trace(fitted_inertia))
-        variables["params"]["inertia"] = inertia.params_from_spd(jnp.asarray(scale * fitted_inertia, jnp.float32))
+        # physical_inertia has unit trace: in frames, pi = J Omega stays O(0.1).
+        variables["params"]["inertia"] = inertia.params_from_spd(jnp.asarray(fitted_inertia, jnp.float32))
         variables = jax.tree.map(np.asarray, variables)
         _atomic_bytes(amortised_path, flax.serialization.to_bytes(variables))
         finish("amortise", time.perf_counter() - tick, frames=int(len(frames_flat)), **figures)

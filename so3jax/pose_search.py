@@ -195,14 +195,21 @@ class PoseSearch:
         self.paths = jax.jit(paths)
         self.m_step = jax.jit(m_step)
 
-    def assign(self, body: splats.SplatBody, frames: jax.Array) -> jax.Array:
+    def assign(self, body: splats.SplatBody, frames: jax.Array, *, templates: jax.Array | None = None) -> jax.Array:
         """The E-step: the grid path of every trajectory of ``(N, T, H, W, 3)`` frames.
+
+        Args:
+          body: the splat body.
+          frames: the trajectories' frames.
+          templates: ``self.templates(body)`` when the caller already rendered them (one
+            body, many blocks of trajectories).
 
         Returns:
           ``(N, T)`` int32 grid indices.
         """
         small = splats.downsample(frames, self.spec.search_downsample)
-        return self.paths(small.reshape(*small.shape[:2], -1), self.templates(body))
+        templates = self.templates(body) if templates is None else templates
+        return self.paths(small.reshape(*small.shape[:2], -1), templates)
 
 
 def assignment_mse(search: PoseSearch, body: splats.SplatBody, frames: jax.Array, stride: int) -> float:

@@ -20,7 +20,7 @@ and shaded by the scene's headlight, ``shade_k = 0.35 + 0.65 max(0, (R n_k).z)``
 datagen scene's ambient and the diffuse of its light along the view axis).
 
 Everything is dense (pixels x splats), which is cheap on a CPU where gathers and
-scatters are not: rendering 4,608 poses at 14x14 with 128 splats takes about a second.
+scatters are not: rendering 4,608 poses at 14x14 with 128 splats takes 1.3 s on 2 cores.
 The body is one fixed 3D object in its own frame, so, unlike a free decoder, it cannot
 explain a wrong assignment of poses by drawing a different picture for each: that is
 what lets `so3jax.pose_search` find the poses from pixels.
