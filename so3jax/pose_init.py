@@ -57,8 +57,9 @@ class PoseInitSpec:
       refine_body_learning_rate: Adam's step size on the splats.
       amortise_steps: steps of encoder regression and decoder training.
       amortise_batch: frames a step.
-      amortise_learning_rate: Adam's step size.
-      roll_augmentation: roll each amortisation frame (and its target) by a random angle.
+      amortise_learning_rate: Adam's peak step size (cosine decay to 1 % of it).
+      roll_augmentation: roll each frame the encoder learns (and its target) by a random
+        angle.
     """
 
     search: pose_search.SearchSpec = pose_search.SearchSpec()
@@ -69,10 +70,10 @@ class PoseInitSpec:
     refine_batch: int = 96
     refine_learning_rate: float = 3e-3
     refine_body_learning_rate: float = 3e-3
-    amortise_steps: int = 3000
+    amortise_steps: int = 6000
     amortise_batch: int = 64
     amortise_learning_rate: float = 1e-3
-    roll_augmentation: bool = True
+    roll_augmentation: bool = False
 
 
 def _atomic_bytes(path: pathlib.Path, payload: bytes) -> None:
@@ -138,8 +139,15 @@ def amortise(
 ) -> tuple[model.Variables, dict]:
     """Trains the encoder to regress ``targets`` and the decoder to draw ``frames`` from them.
 
-    ``loss = mean |R_enc(I) - R*|_F^2 + mean (D(R*) - I)^2``, each frame (and its target)
-    rolled by a random angle when ``spec.roll_augmentation`` (`so3jax.augment`).
+    ``loss = mean sqrt(|R_enc(I) - R*|_F^2 + eps) + mean (D(R*) - I)^2``. The encoder's
+    term is the chordal distance (``2 sqrt(2) sin(theta / 2)``), an L1 loss in the angle:
+    a frame whose pose one image cannot tell (a cube seen face-on, up to its four-fold
+    symmetry) costs the regression its angle, not its square, so it pulls the other
+    frames' fit less (BUILD_NOTES.md, "Learning: pose discovery", measured with the
+    geodesic angle itself, whose gradient is unbounded at zero; the chord is smooth). Both learning rates decay on a cosine from ``spec.amortise_learning_rate``
+    to 1 % of it. With ``spec.roll_augmentation`` the encoder's frames (and targets) are
+    rolled by a random angle (`so3jax.augment`); the decoder always learns unrolled frames,
+    since a bilinear roll is a render only to about 1e-3 of pixel MSE.
 
     Args:
       spec: sizes.
@@ -151,33 +159,38 @@ def amortise(
       show_progress: progress bar.
 
     Returns:
-      ``(variables, {"rotation_loss", "reconstruction_mse"})`` with the last 100 steps'
-      mean losses.
+      ``(variables, {"rotation_loss_rad", "reconstruction_mse"})``: the last 100 steps'
+      mean angle between encoded and target rotations, and mean decoder MSE.
     """
     networks = {"encoder": variables["params"]["encoder"], "decoder": variables["params"]["decoder"]}
-    optimizer = optax.adam(spec.amortise_learning_rate)
+    schedule = optax.cosine_decay_schedule(spec.amortise_learning_rate, max(1, spec.amortise_steps), alpha=0.01)
+    optimizer = optax.adam(schedule)
     frames = jnp.asarray(frames)
     targets = jnp.asarray(targets, jnp.float32)
 
-    def loss_fn(params, batch_stats, images, rotations):
+    def loss_fn(params, batch_stats, images, rotations, encoder_images, encoder_rotations):
         full = {"params": {**variables["params"], **params}, "batch_stats": batch_stats}
-        encoded, encoder_stats = model.encode(model_spec, full, images, train=True)
+        encoded, encoder_stats = model.encode(model_spec, full, encoder_images, train=True)
         decoded, decoder_stats = model.decode(model_spec, full, rotations, train=True)
-        rotation_loss = jnp.mean(jnp.sum((encoded - rotations) ** 2, axis=(-2, -1)))
+        chordal = jnp.sqrt(jnp.sum((encoded - encoder_rotations) ** 2, axis=(-2, -1)) + 1e-8)
         reconstruction = jnp.mean((decoded - images) ** 2)
         stats = {"encoder": encoder_stats, "decoder": decoder_stats}
-        return rotation_loss + reconstruction, (stats, rotation_loss, reconstruction)
+        # chord = 2 sqrt(2) sin(theta / 2), reported as the angle.
+        angle = 2.0 * jnp.arcsin(jnp.clip(chordal / (2.0 * jnp.sqrt(2.0)), 0.0, 1.0))
+        return jnp.mean(chordal) + reconstruction, (stats, jnp.mean(angle), reconstruction)
 
     @jax.jit
     def step(params, batch_stats, opt_state, step_key):
         index_key, angle_key = jax.random.split(step_key)
         index = jax.random.randint(index_key, (spec.amortise_batch,), 0, frames.shape[0])
         images, rotations = frames[index].astype(jnp.float32) / 255.0, targets[index]
+        encoder_images, encoder_rotations = images, rotations
         if spec.roll_augmentation:
             angles = jax.random.uniform(angle_key, (spec.amortise_batch,), minval=-jnp.pi, maxval=jnp.pi)
-            images, rotations = augment.roll_images(images, angles), augment.roll_rotations(rotations, angles)
+            encoder_images = augment.roll_images(images, angles)
+            encoder_rotations = augment.roll_rotations(rotations, angles)
         (_, (stats, rotation_loss, reconstruction)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            params, batch_stats, images, rotations
+            params, batch_stats, images, rotations, encoder_images, encoder_rotations
         )
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), stats, opt_state, rotation_loss, reconstruction
@@ -191,10 +204,10 @@ def amortise(
         )
         if index % 50 == 0 or index >= spec.amortise_steps - 100:
             history.append((index, float(rotation_loss), float(reconstruction)))
-            progress.set_postfix(rotation=f"{history[-1][1]:.4f}", mse=f"{history[-1][2]:.4f}")
+            progress.set_postfix(angle=f"{history[-1][1]:.3f}", mse=f"{history[-1][2]:.4f}")
     tail = [h for h in history if h[0] >= spec.amortise_steps - 100] or history[-1:]
     figures = {
-        "rotation_loss": float(np.mean([h[1] for h in tail])),
+        "rotation_loss_rad": float(np.mean([h[1] for h in tail])),
         "reconstruction_mse": float(np.mean([h[2] for h in tail])),
     }
     return {"params": {**variables["params"], **params}, "batch_stats": batch_stats}, figures

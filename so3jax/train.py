@@ -229,6 +229,9 @@ def recipe_from_config(config: ml_collections.ConfigDict, total_steps: int) -> t
         lr_schedule=config.optimizer.lr_schedule,
         lr_warmup_steps=int(config.optimizer.lr_warmup_steps),
         total_steps=total_steps,
+        hold_dynamics=config.get("pose_init") is not None
+        and bool(config.pose_init.enabled)
+        and bool(config.pose_init.get("hold_inertia", False)),
     )
 
 

@@ -40,6 +40,8 @@ class Recipe:
       lr_schedule: ``"constant"`` or ``"cosine"`` (to 0 at ``total_steps``).
       lr_warmup_steps: linear learning-rate warm-up steps.
       total_steps: length of the run (for the cosine schedule).
+      hold_dynamics: leave the dynamics parameters where they start (the pose-first
+        start's fitted ``J``, `so3jax.pose_init`): their group gets no update.
     """
 
     weights: LossWeights = LossWeights()
@@ -50,6 +52,7 @@ class Recipe:
     lr_schedule: str = "constant"
     lr_warmup_steps: int = 0
     total_steps: int = 1
+    hold_dynamics: bool = False
 
 
 @flax.struct.dataclass
@@ -87,7 +90,7 @@ def _schedule(peak: float, recipe: Recipe) -> optax.Schedule:
 
 
 def make_optimizer(recipe: Recipe) -> optax.GradientTransformation:
-    """Adam with one learning rate for the encoder and decoder, one for the dynamics.
+    """Adam with one learning rate for the encoder and decoder, one for the dynamics (or none: held).
 
     Args:
       recipe: learning rates and schedule.
@@ -101,7 +104,11 @@ def make_optimizer(recipe: Recipe) -> optax.GradientTransformation:
     return optax.multi_transform(
         {
             "networks": optax.adam(_schedule(recipe.learning_rate_networks, recipe)),
-            "dynamics": optax.adam(_schedule(recipe.learning_rate_dynamics, recipe)),
+            "dynamics": (
+                optax.set_to_zero()
+                if recipe.hold_dynamics
+                else optax.adam(_schedule(recipe.learning_rate_dynamics, recipe))
+            ),
         },
         labels,
     )

@@ -16,9 +16,13 @@ so only the normalised moments and the axes are identifiable (BUILD_NOTES.md, "T
 
 Six numbers a trajectory and five for ``J`` explain a hundred frames, so the fitted
 rotations are the observed ones with the grid's quantisation and the search's outliers
-averaged out, and they obey Euler's equations by construction. The fit starts with an
-isotropic ``J`` on the first frames of each trajectory and extends the window, so the
-rates are right before the inertia has to explain how they change.
+averaged out, and they obey Euler's equations by construction. The fit starts on the first
+frames of each trajectory and extends the window, so the rates are right before the
+inertia has to explain how they change. The loss over ``J`` has local minima (a fit from
+an isotropic start can settle on moments 20 % and axes 80 degrees off while the poses it
+fits are 0.2 rad from the truth), so ``J`` is fitted from several starts at once (the
+isotropic one and random unit-trace tensors, vectorised) and the start with the lowest
+full-length loss is kept.
 """
 
 import dataclasses
@@ -60,13 +64,19 @@ class FitSpec:
       learning_rate: Adam's step size.
       robust_scale: ``c`` of the Cauchy loss, radians.
       fit_inertia: learn ``J`` (else it stays at ``initial_inertia``).
+      inertia_starts: starts of ``J`` fitted side by side when ``fit_inertia``: the
+        given (or isotropic) one and ``inertia_starts - 1`` random ones
+        (`random_inertia_starts`); the lowest final loss wins.
+      seed: seed of the random starts.
     """
 
-    windows: tuple[int, ...] = (8, 20, 50, 100)
+    windows: tuple[int, ...] = (8, 14, 20, 30, 50, 70, 100)
     steps_per_window: int = 300
     learning_rate: float = 1e-2
     robust_scale: float = 0.2
     fit_inertia: bool = True
+    inertia_starts: int = 4
+    seed: int = 0
 
 
 def inertia_of(params: TrajectoryParams) -> jax.Array:
@@ -136,6 +146,29 @@ def initial_params(
     )
 
 
+def random_inertia_starts(count: int, *, seed: int = 0) -> np.ndarray:
+    """``(count, 3, 3)`` random physical unit-trace ``J``: random axes, moments away from degenerate.
+
+    The moments are Dirichlet(2, 2, 2) draws raised to at least 0.05 and cut to the
+    triangle inequality (the largest at most the sum of the other two), then renormalised.
+
+    Args:
+      count: how many.
+      seed: numpy seed.
+    """
+    rng = np.random.default_rng(seed)
+    starts = []
+    for _ in range(count):
+        moments = np.maximum(rng.dirichlet([2.0, 2.0, 2.0]), 0.05)
+        moments = np.sort(moments)
+        moments[2] = min(moments[2], moments[0] + moments[1])
+        moments /= moments.sum()
+        axes, upper = np.linalg.qr(rng.normal(size=(3, 3)))
+        axes = axes * np.sign(np.diag(upper))
+        starts.append((axes * moments) @ axes.T)
+    return np.asarray(starts).reshape(count, 3, 3)
+
+
 class TrajectoryFit(NamedTuple):
     """The result of `fit_trajectories`.
 
@@ -145,6 +178,8 @@ class TrajectoryFit(NamedTuple):
       rotations: ``(N, T, 3, 3)`` the fitted trajectories.
       angular_velocity: ``(N, T, 3)`` their body rates, radians a frame.
       residual_rad: ``(N, T)`` angle between fitted and observed orientations.
+      start_losses: ``(S,)`` final full-length loss of each ``J`` start (the kept one is
+        the smallest).
     """
 
     params: TrajectoryParams
@@ -152,6 +187,7 @@ class TrajectoryFit(NamedTuple):
     rotations: np.ndarray
     angular_velocity: np.ndarray
     residual_rad: np.ndarray
+    start_losses: np.ndarray
 
 
 def fit_trajectories(
@@ -177,25 +213,33 @@ def fit_trajectories(
     params = initial_params(observed) if params is None else params
     optimizer = optax.adam(spec.learning_rate)
     windows = sorted({min(w, num_frames) for w in spec.windows})
+    starts = [params]
+    if spec.fit_inertia and spec.inertia_starts > 1:
+        for matrix in random_inertia_starts(spec.inertia_starts - 1, seed=spec.seed):
+            starts.append(params._replace(inertia=inertia.params_from_spd(jnp.asarray(matrix, jnp.float32))))
+    stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *starts)
 
     def loss(p, window):
         if not spec.fit_inertia:
             p = p._replace(inertia=jax.lax.stop_gradient(p.inertia))
         return fit_loss(p, observed, window, spec.robust_scale)
 
-    @jax.jit
-    def run(p, window):
+    def run_one(p, window):
         def step(carry, _):
             p, state = carry
             value, grads = jax.value_and_grad(loss)(p, window)
             updates, state = optimizer.update(grads, state, p)
             return (optax.apply_updates(p, updates), state), value
 
-        (p, _), values = jax.lax.scan(step, (p, optimizer.init(p)), None, length=spec.steps_per_window)
-        return p, values
+        (p, _), _ = jax.lax.scan(step, (p, optimizer.init(p)), None, length=spec.steps_per_window)
+        return p
 
+    run = jax.jit(jax.vmap(run_one, in_axes=(0, None)))
     for window in tqdm(windows, desc="trajectory fit", unit="stage", disable=not show_progress):
-        params, _ = run(params, jnp.asarray(window))
+        stacked = run(stacked, jnp.asarray(window))
+    start_losses = np.asarray(jax.jit(jax.vmap(lambda p: loss(p, num_frames)))(stacked))
+    best = int(np.nanargmin(start_losses))
+    params = jax.tree.map(lambda leaf: leaf[best], stacked)
     inertia_tensor = inertia_of(params)
 
     @jax.jit
@@ -213,4 +257,5 @@ def fit_trajectories(
         rotations=np.asarray(fitted),
         angular_velocity=np.asarray(jnp.concatenate([rates, rates[:, -1:]], axis=1)),
         residual_rad=np.asarray(residual),
+        start_losses=start_losses,
     )

@@ -37,7 +37,7 @@ def test_a_pose_first_run_starts_from_its_stages_and_reuses_them_on_resume(tiny_
         config.training.num_steps = 4
         config.pose_init.update(TINY_POSE_INIT)
     workdir = tmp_path / "run"
-    train.train_and_evaluate(config, workdir)
+    state = train.train_and_evaluate(config, workdir)
     cache = workdir / train.POSE_INIT_DIR
     report = json.loads((cache / "report.json").read_text())
     assert set(report) == {"search", "refine", "label", "amortise"}
@@ -54,6 +54,10 @@ def test_a_pose_first_run_starts_from_its_stages_and_reuses_them_on_resume(tiny_
     stored = flax.serialization.msgpack_restore((cache / "amortised.msgpack").read_bytes())
     start = np.asarray(inertia.spd_from_params(stored["params"]["inertia"]))
     np.testing.assert_allclose(start, expected, atol=1e-5)
+    # config.pose_init.hold_inertia: the fine-tuning's four steps left J where it started.
+    assert config.pose_init.hold_inertia
+    held = np.asarray(inertia.spd_from_params(jax.device_get(state.params["inertia"])))
+    np.testing.assert_allclose(held, start, atol=1e-7)
     # A rerun resumes its checkpoints and runs no stage again (the search would raise).
     monkeypatch.setattr(pose_search, "discover_poses", lambda *a, **k: pytest.fail("the search ran again"))
     with config.unlocked():

@@ -117,9 +117,12 @@ def get_config() -> ml_collections.ConfigDict:
     config.pose_init.search_restart_rounds = 6
     config.pose_init.smoothness_weight = 20.0  # x squared transition angle, against 1e3 x MSE
     config.pose_init.refine_steps = 600  # photometric refinement of trajectories, J and splats
-    config.pose_init.amortise_steps = 2000
+    config.pose_init.amortise_steps = 6000  # cosine-decayed Adam steps of encoder and decoder
     config.pose_init.amortise_batch = 64
-    config.pose_init.roll_augmentation = True  # camera-roll augmentation while amortising
+    config.pose_init.roll_augmentation = False  # camera-roll augmentation of the encoder's frames
+    # Keep the stages' J through the fine-tuning (the paper's losses moved it away from the
+    # truth: BUILD_NOTES.md, "Learning: pose discovery").
+    config.pose_init.hold_inertia = True
 
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3

@@ -16,7 +16,7 @@ README.md, "Two commands".
 from experiments.configs import pose
 
 QUICKSTART_STEPS = 300
-QUICKSTART_AMORTISE_STEPS = 1500
+QUICKSTART_AMORTISE_STEPS = 2500
 
 
 def get_config():
