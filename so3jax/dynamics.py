@@ -147,11 +147,16 @@ def rollout(
     solver: SolverName = "rk4",
     rtol: float = 1e-8,
     atol: float = 1e-8,
+    substeps: int = 1,
 ) -> RigidBodyState:
     """Integrates the Lie-Poisson equations frame by frame with diffrax.
 
-    Each frame interval ``[t, t + dt]`` is one diffrax solve: one fixed RK4 step by
-    default, or an adaptive Tsit5/Dopri5 solve with the given tolerances. The
+    Each frame interval ``[t, t + dt]`` is one diffrax solve: ``substeps`` fixed RK4
+    steps (one by default), or an adaptive Tsit5/Dopri5 solve with the given tolerances.
+    One RK4 step a frame is accurate for the datasets' rates (0.05-0.16 rad a frame) but
+    unstable near 3 rad a frame (the energy grows without bound in 13 % of 9-frame
+    rollouts of the prism's ``J``), a rate an encoder's two conditioning frames can imply
+    when one of them is off by its symmetry; more substeps keep such a rollout bounded. The
     quaternion is renormalised after every frame (Andrle and Crassidis), so the
     returned orientations are unit quaternions.
 
@@ -164,6 +169,7 @@ def rollout(
       solver: ``"rk4"`` (fixed step, the default), ``"tsit5"`` or ``"dopri5"``.
       rtol: relative tolerance of the adaptive solvers.
       atol: absolute tolerance of the adaptive solvers.
+      substeps: RK4 steps a frame (a static Python int; RK4 only).
 
     Returns:
       `RigidBodyState` with leaves of shape ``(num_steps + 1, 4)`` and
@@ -171,10 +177,15 @@ def rollout(
     """
     if int(num_steps) != num_steps or num_steps < 0:
         raise ValueError(f"num_steps must be a non-negative int, got {num_steps!r}")
+    if int(substeps) != substeps or substeps < 1:
+        raise ValueError(f"substeps must be a positive int, got {substeps!r}")
+    if substeps != 1 and solver != "rk4":
+        raise ValueError(f"substeps applies to the fixed-step rk4 solver only, got solver {solver!r}")
     ode_solver = _make_solver(solver)
+    dt0 = dt / int(substeps)
     if solver == "rk4":
         controller = diffrax.ConstantStepSize()
-        max_steps = 1
+        max_steps = int(substeps)
     else:
         controller = diffrax.PIDController(rtol=rtol, atol=atol)
         max_steps = 4096
@@ -186,7 +197,7 @@ def rollout(
             ode_solver,
             t0=0.0,
             t1=dt,
-            dt0=dt,
+            dt0=dt0,
             y0=state,
             args=inverse_inertia,
             stepsize_controller=controller,

@@ -114,7 +114,13 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
         inertia_tensor = inertia.spd_from_params(params["inertia"])
         start = model.initial_state(encoded[first - 2], encoded[first - 1], inertia_tensor, spec.frame_dt)
         states = dynamics.rollout(
-            start.q, start.pi, jnp.linalg.inv(inertia_tensor), spec.frame_dt, horizon + 1, solver=spec.solver
+            start.q,
+            start.pi,
+            jnp.linalg.inv(inertia_tensor),
+            spec.frame_dt,
+            horizon + 1,
+            solver=spec.solver,
+            substeps=spec.rk4_substeps,
         )
         predicted, momenta = so3.quaternion_to_rotation(states.q[2:]), states.pi
     elif spec.dynamics == "lstm":

@@ -61,6 +61,7 @@ class ModelSpec:
       frame_dt: time between frames in the model's time unit (``1e-3`` in seconds as the
         paper, or ``1.0`` when time is measured in frames).
       solver: ``so3jax.dynamics.rollout`` solver.
+      rk4_substeps: RK4 steps a frame (`so3jax.dynamics.rollout`'s ``substeps``).
       initial_inertia: ``J`` at initialisation (isotropic by default).
       conv_impl: `so3jax.layers` convolution implementation (same mathematics).
       pool_impl: `so3jax.layers` max-pool implementation (same mathematics).
@@ -77,6 +78,7 @@ class ModelSpec:
     decoder_kind: DecoderKind = "mirror"
     frame_dt: float = 1e-3
     solver: str = "rk4"
+    rk4_substeps: int = 1
     initial_inertia: tuple[float, float, float] = (1.0, 1.0, 1.0)
     conv_impl: str = "xla"
     pool_impl: str = "xla"
@@ -306,7 +308,9 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
         omegas = so3.angular_velocity(encoded[:, :-1], encoded[:, 1:], spec.frame_dt)
         start = initial_state(encoded[:, 0], encoded[:, 1], inertia_tensor, spec.frame_dt)
         rollout = jax.vmap(
-            lambda q, pi: dynamics.rollout(q, pi, inverse_inertia, spec.frame_dt, tau - 1, solver=spec.solver)
+            lambda q, pi: dynamics.rollout(
+                q, pi, inverse_inertia, spec.frame_dt, tau - 1, solver=spec.solver, substeps=spec.rk4_substeps
+            )
         )
         states = rollout(start.q, start.pi)
         predicted = so3.quaternion_to_rotation(states.q)

@@ -112,6 +112,11 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     for path in _NON_NEGATIVE:
         if not get(path) >= 0:
             raise ValueError(f"config.{path} must be non-negative, got {get(path)!r}")
+    substeps = config.model.get("rk4_substeps", 1)
+    if not (isinstance(substeps, int) and substeps >= 1):
+        raise ValueError(f"config.model.rk4_substeps must be a positive integer, got {substeps!r}")
+    if substeps != 1 and config.model.solver != "rk4":
+        raise ValueError(f"config.model.rk4_substeps applies to config.model.solver='rk4', got {config.model.solver!r}")
     if config.training.seq_len < 3:
         raise ValueError(
             f"config.training.seq_len must be at least 3 (2 frames condition, 1 is predicted), got {config.training.seq_len}"
@@ -193,6 +198,7 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         decoder_kind=config.model.decoder_kind,
         frame_dt=float(dataset.metadata["dt"]) if time_unit == "seconds" else 1.0,
         solver=config.model.solver,
+        rk4_substeps=int(config.model.get("rk4_substeps", 1)),
         initial_inertia=tuple(float(x) for x in config.model.initial_inertia),
         dynamics=config.model.dynamics,
         unpool_with_ground_truth_indices=bool(config.model.unpool_with_ground_truth_indices),

@@ -169,3 +169,27 @@ def test_rollout_refuses_bad_arguments():
         dynamics.rollout(jnp.array([1.0, 0, 0, 0]), jnp.ones(3), jnp.eye(3), DT, 3, solver="euler")
     with pytest.raises(ValueError, match="num_steps"):
         dynamics.rollout(jnp.array([1.0, 0, 0, 0]), jnp.ones(3), jnp.eye(3), DT, -1)
+
+
+def test_rk4_substeps_keep_a_fast_rollout_on_the_float64_solution(x64):
+    # 3 rad a frame (an encoder pair off by its symmetry): one RK4 step a frame drifts far
+    # from the true solution; four substeps stay close to it, and each equals four frames
+    # of a quarter of the time step.
+    inertia_tensor = np.diag([0.119, 0.403, 0.477])
+    inverse_inertia = np.linalg.inv(inertia_tensor)
+    omega = np.array([2.0, -1.5, 1.6])
+    omega *= 3.0 / np.linalg.norm(omega)
+    q0, pi0 = np.array([1.0, 0.0, 0.0, 0.0]), inertia_tensor @ omega
+    _, reference_pi = reference_solution(q0, pi0, inverse_inertia, np.arange(10.0))
+    errors = {}
+    for substeps in (1, 4):
+        states = dynamics.rollout(
+            jnp.asarray(q0), jnp.asarray(pi0), jnp.asarray(inverse_inertia), 1.0, 9, substeps=substeps
+        )
+        errors[substeps] = np.abs(np.asarray(states.pi) - reference_pi).max() / np.linalg.norm(pi0)
+    assert errors[1] > 0.05 and errors[4] < 0.01, errors
+    quarter = dynamics.rollout(jnp.asarray(q0), jnp.asarray(pi0), jnp.asarray(inverse_inertia), 0.25, 36)
+    substepped = dynamics.rollout(jnp.asarray(q0), jnp.asarray(pi0), jnp.asarray(inverse_inertia), 1.0, 9, substeps=4)
+    np.testing.assert_allclose(substepped.pi, quarter.pi[::4], atol=1e-9)
+    with pytest.raises(ValueError, match="substeps"):
+        dynamics.rollout(jnp.asarray(q0), jnp.asarray(pi0), jnp.asarray(inverse_inertia), 1.0, 9, substeps=0)

@@ -107,6 +107,7 @@ def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_pat
         ("training.num_steps", -5, "must be positive, or -1"),
         ("optimizer.learning_rate_networks", float("inf"), "must be positive and finite"),
         ("optimizer.learning_rate_dynamics", float("nan"), "must be positive and finite"),
+        ("model.rk4_substeps", 0, "must be a positive integer"),
     ],
 )
 def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_path, field, value, message):

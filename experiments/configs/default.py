@@ -67,6 +67,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.model.ray_decoder_octaves = 0  # Fourier features of its inputs (0: none)
     config.model.time_unit = "seconds"  # the paper's dt = 1e-3; "frames" measures time in frames
     config.model.solver = "rk4"
+    config.model.rk4_substeps = 1  # RK4 steps a frame (so3jax.dynamics.rollout)
     # so3jax.layers implementations (same mathematics): "auto" takes the custom CPU
     # gradients on CPU and plain XLA on GPU (BUILD_NOTES.md, "Fast CPU layers").
     config.model.conv_impl = "auto"

@@ -23,6 +23,9 @@ def get_config(preset: str = "uniform_prism"):
     config = default.get_config()
     config.dataset.generation.preset = preset
     config.model.time_unit = "frames"
+    # An encoded pair off by the body's symmetry implies up to pi rad a frame; one RK4 step
+    # a frame diverges there (so3jax.dynamics.rollout), four do not.
+    config.model.rk4_substeps = 4
     config.pose_init.enabled = True
     config.optimizer.learning_rate_networks = 3e-4
     config.optimizer.learning_rate_dynamics = 3e-4
