@@ -15,9 +15,7 @@ tab:orange.
 
 import itertools
 import math
-import os
-import tempfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import IO
 
@@ -25,6 +23,8 @@ import numpy as np
 from matplotlib.backend_bases import FigureCanvasBase
 from matplotlib.figure import Figure
 from PIL import Image
+
+from so3jax import atomic
 
 TRUTH_COLOR = "black"
 ENCODED_COLOR = "tab:blue"
@@ -59,29 +59,13 @@ def _shaped(name: str, value, spec: tuple[int | str, ...], dims: dict[str, int])
     return array
 
 
-def _write_atomically(path: str | Path, write: Callable[[IO[bytes]], None]) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    try:
-        with os.fdopen(descriptor, "wb") as stream:
-            write(stream)
-        # mkstemp creates the file owner-only (0600); a figure should read like any other file.
-        os.chmod(temporary, 0o644)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def _save_figure(figure: Figure, path: str | Path) -> Path:
     # The format comes from the suffix; given a file object, matplotlib would not append
     # ".png" to a suffix-less name, which would break the rename.
     fmt = Path(path).suffix.lstrip(".").lower() or "png"
     if fmt not in FigureCanvasBase.get_supported_filetypes():
         raise ValueError(f"path must end in a matplotlib format such as .png, got {str(path)!r}")
-    return _write_atomically(path, lambda stream: figure.savefig(stream, format=fmt, dpi=_DPI))
+    return atomic.write_with(path, lambda stream: figure.savefig(stream, format=fmt, dpi=_DPI))
 
 
 def _to_uint8(images: np.ndarray) -> np.ndarray:
@@ -163,7 +147,7 @@ def save_rollout_gif(path, ground_truth, predicted, *, scale: int = 4, frame_dur
             optimize=False,  # no palette trimming or transparent deltas: plain frames for any viewer
         )
 
-    return _write_atomically(path, write)
+    return atomic.write_with(path, write)
 
 
 def save_s2s2_trajectories(path, encoded_rotations, predicted_rotations, *, true_rotations=None) -> Path:

@@ -14,11 +14,12 @@ import json
 import logging
 import os
 import pathlib
-import tempfile
 from collections.abc import Callable, Mapping
 
 import numpy as np
 from tensorboardX import SummaryWriter
+
+from so3jax import atomic
 
 METRICS_FILE = "metrics.jsonl"
 
@@ -96,15 +97,7 @@ def repair_metrics(path: pathlib.Path, keep_through_step: int, *, notify: Callab
     new_text = "".join(line + "\n" for line in kept)
     if new_text == text:
         return
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "w", encoding="utf-8") as stream:
-            stream.write(new_text)
-        os.chmod(temporary, 0o644)
-        os.replace(temporary, path)
-    except BaseException:
-        pathlib.Path(temporary).unlink(missing_ok=True)
-        raise
+    atomic.write_text(path, new_text)
 
 
 class MetricsLog:

@@ -26,9 +26,7 @@ after the last finished stage.
 import dataclasses
 import io
 import json
-import os
 import pathlib
-import tempfile
 import time
 from collections.abc import Callable
 
@@ -39,7 +37,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from so3jax import augment, inertia, model, pose_search, splats, trajectory_fit
+from so3jax import atomic, augment, inertia, model, pose_search, splats, trajectory_fit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,18 +74,10 @@ class PoseInitSpec:
     roll_augmentation: bool = False
 
 
-def _atomic_bytes(path: pathlib.Path, payload: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(descriptor, "wb") as stream:
-        stream.write(payload)
-    os.replace(temporary, path)
-
-
 def _save_arrays(path: pathlib.Path, **arrays) -> None:
     buffer = io.BytesIO()
     np.savez(buffer, **{name: np.asarray(value) for name, value in arrays.items()})
-    _atomic_bytes(path, buffer.getvalue())
+    atomic.write_bytes(path, buffer.getvalue())
 
 
 def _load_arrays(path: pathlib.Path) -> dict[str, np.ndarray] | None:
@@ -251,7 +241,7 @@ def run_pose_init(
 
     def finish(stage: str, seconds: float, **figures):
         report[stage] = {"seconds": round(seconds, 1), **figures}
-        _atomic_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
+        atomic.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
         log(f"pose init: {stage} done in {seconds:.0f} s " + json.dumps(figures))
 
     frames = np.asarray(train_images[:searched], np.float32) / 255.0
@@ -320,6 +310,6 @@ def run_pose_init(
         # physical_inertia has unit trace: in frames, pi = J Omega stays O(0.1).
         variables["params"]["inertia"] = inertia.params_from_spd(jnp.asarray(fitted_inertia, jnp.float32))
         variables = jax.tree.map(np.asarray, variables)
-        _atomic_bytes(amortised_path, flax.serialization.to_bytes(variables))
+        atomic.write_bytes(amortised_path, flax.serialization.to_bytes(variables))
         finish("amortise", time.perf_counter() - tick, frames=int(len(frames_flat)), **figures)
     return variables, report

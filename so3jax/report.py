@@ -17,9 +17,7 @@ into the true body frame with the alignment's ``B``.
 
 import json
 import logging
-import os
 import pathlib
-import tempfile
 import time
 
 import jax
@@ -27,7 +25,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from so3jax import alignment, baselines, data, evaluate, figures, model, splats, train, train_step, windows
+from so3jax import alignment, atomic, baselines, data, evaluate, figures, model, splats, train, train_step, windows
 from so3jax.checkpoints import CheckpointError, RunCheckpoints
 from so3jax.metrics_log import read_metrics
 
@@ -165,14 +163,6 @@ def restore_variables(spec: model.ModelSpec, config, workdir: pathlib.Path, chec
     finally:
         checkpoints.close()
     return {"params": state.params, "batch_stats": state.batch_stats}, int(state.step)
-
-
-def _atomic_write_text(path: pathlib.Path, text: str) -> None:
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(descriptor, "w", encoding="utf-8") as stream:
-        stream.write(text)
-    os.chmod(temporary, 0o644)
-    os.replace(temporary, path)
 
 
 def _training_minutes(records: list[dict]) -> float:
@@ -528,5 +518,5 @@ def evaluate_workdir(
         "figures": figure_paths,
         "config": json.loads(config.to_json_best_effort()),
     }
-    _atomic_write_text(workdir / EVAL_FILE, json.dumps(report, indent=2) + "\n")
+    atomic.write_text(workdir / EVAL_FILE, json.dumps(report, indent=2) + "\n")
     return report
