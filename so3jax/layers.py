@@ -58,9 +58,9 @@ def _pad_spatial(x: Images, pad: int) -> Images:
 
 
 def _input_grad(dy: Images, kernel: Kernel3x3, pad: int) -> Images:
-    # The adjoint of a correlation padded by p is a correlation with the flipped kernel
-    # padded by 2 - p: a forward conv, which XLA's CPU backend runs fast.
-    return _xla_conv(dy, jnp.flip(kernel, (0, 1)).swapaxes(2, 3), 2 - pad)
+    # The adjoint of a k x k correlation padded by p is a correlation with the flipped
+    # kernel padded by k - 1 - p: a forward conv, which XLA's CPU backend runs fast.
+    return _xla_conv(dy, jnp.flip(kernel, (0, 1)).swapaxes(2, 3), kernel.shape[0] - 1 - pad)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
@@ -79,36 +79,39 @@ _PATCH_CHANNELS = 4
 
 def _kernel_grad(x_padded: Images, dy: Images) -> Kernel3x3:
     # dK[i, j, c, o] = sum_{n, h, w} x_pad[n, h + i, w + j, c] dy[n, h, w, o], contracting
-    # every pixel. XLA's CPU dots contract long, skinny operands slowly, so the layout is
-    # chosen by the channel counts (same sum, another order of float additions):
+    # every pixel, for a k x k kernel (3 x 3, or the 2 x 2 phases of `upsample_conv2d`).
+    # XLA's CPU dots contract long, skinny operands slowly, so the layout is chosen by the
+    # channel counts (same sum, another order of float additions):
     out_h, out_w, cin, cout = dy.shape[1], dy.shape[2], x_padded.shape[3], dy.shape[3]
+    k = x_padded.shape[1] - out_h + 1
     if cin <= _PATCH_CHANNELS:
-        # few input channels: one product against the (pixels, 9 C_in) patches of x.
+        # few input channels: one product against the (pixels, k^2 C_in) patches of x.
         patches = jnp.stack(
-            [jnp.stack([x_padded[:, i : i + out_h, j : j + out_w, :] for j in range(3)], axis=-2) for i in range(3)],
+            [jnp.stack([x_padded[:, i : i + out_h, j : j + out_w, :] for j in range(k)], axis=-2) for i in range(k)],
             axis=-3,
         )
-        return (patches.reshape(-1, 9 * cin).T @ dy.reshape(-1, cout)).reshape(3, 3, cin, cout)
+        return (patches.reshape(-1, k * k * cin).T @ dy.reshape(-1, cout)).reshape(k, k, cin, cout)
     if cout <= _PATCH_CHANNELS:
         # few output channels: the same sum over padded pixels h' = h + i, as one product
-        # of x_pad against the (padded pixels, 9 C_out) patches of dy, zero outside dy.
+        # of x_pad against the (padded pixels, k^2 C_out) patches of dy, zero outside dy.
         pad_h, pad_w = x_padded.shape[1], x_padded.shape[2]
-        dy_padded = _pad_spatial(dy, 2)
+        e = k - 1
+        dy_padded = _pad_spatial(dy, e)
         patches = jnp.stack(
             [
-                jnp.stack([dy_padded[:, 2 - i : 2 - i + pad_h, 2 - j : 2 - j + pad_w, :] for j in range(3)], axis=-2)
-                for i in range(3)
+                jnp.stack([dy_padded[:, e - i : e - i + pad_h, e - j : e - j + pad_w, :] for j in range(k)], axis=-2)
+                for i in range(k)
             ],
             axis=-3,
         )
-        product = x_padded.reshape(-1, cin).T @ patches.reshape(-1, 9 * cout)
-        return product.reshape(cin, 3, 3, cout).transpose(1, 2, 0, 3)
-    # otherwise nine products, one per kernel position.
+        product = x_padded.reshape(-1, cin).T @ patches.reshape(-1, k * k * cout)
+        return product.reshape(cin, k, k, cout).transpose(1, 2, 0, 3)
+    # otherwise k^2 products, one per kernel position.
     dy_rows = dy.reshape(-1, cout)
     return jnp.stack(
         [
-            jnp.stack([x_padded[:, i : i + out_h, j : j + out_w, :].reshape(-1, cin).T @ dy_rows for j in range(3)])
-            for i in range(3)
+            jnp.stack([x_padded[:, i : i + out_h, j : j + out_w, :].reshape(-1, cin).T @ dy_rows for j in range(k)])
+            for i in range(k)
         ]
     )
 
@@ -248,6 +251,61 @@ def upsample_nearest_2x(x: Images) -> Images:
     return jnp.broadcast_to(x[:, :, None, :, None, :], (n, h, 2, w, 2, c)).reshape(n, 2 * h, 2 * w, c)
 
 
+# _PHASE_TAPS[r, t, i] = 1 where tap i of a 3-tap correlation of a nearest-2x-upsampled
+# signal reads low-resolution sample t (of two) for an output of parity r, at an even
+# padding: y[2a] = (K0 + K1) x[a - 1] + K2 x[a] and y[2a + 1] = K0 x[a - 1] + (K1 + K2) x[a]
+# (FULL; x[-1] = 0, and the same taps one sample later for VALID).
+_PHASE_TAPS = ((1.0, 1.0, 0.0), (0.0, 0.0, 1.0)), ((1.0, 0.0, 0.0), (0.0, 1.0, 1.0))
+
+
+def _phase_kernel(kernel: Kernel3x3) -> Float[Array, "2 2 in_channels 4*out_channels"]:
+    # The four output parities (r, c) as the output channels (r, c, o) of one 2x2 kernel.
+    taps = jnp.asarray(_PHASE_TAPS, kernel.dtype)
+    cin, cout = kernel.shape[2:]
+    return jnp.einsum("rti,cuj,ijxo->tuxrco", taps, taps, kernel).reshape(2, 2, cin, 4 * cout)
+
+
+def upsample_conv2d(
+    x: Images, kernel: Kernel3x3, bias: Bias | None = None, *, padding: Padding = "FULL", impl: ConvImpl = "xla"
+) -> Images:
+    """`conv2d(upsample_nearest_2x(x), kernel, bias, padding=padding)`, as one operation.
+
+    With ``impl="matmul_vjp"`` and an even padding (FULL or VALID) it is computed
+    polyphase: each of the four output parities ``y[:, 2a + r, 2b + c]`` is a 2x2
+    correlation of the low-resolution ``x`` (padded by ``p / 2``) with sums of the 3x3
+    kernel's taps (`_PHASE_TAPS`), the four run as one 2x2 convolution with ``4 C_out``
+    output channels and interleaved. That is 4/9 of the multiply-adds, and neither the
+    upsampled input nor its gradient is ever built; the gradients are those of the same
+    linear map (the 2x2 convolution has `conv2d`'s matmul backward). ``impl="xla"``, and
+    SAME padding, upsample and then convolve.
+
+    Args:
+        x: images, NHWC, ``(N, H, W, C_in)``.
+        kernel: HWIO kernel of shape ``(3, 3, C_in, C_out)``, applied at the upsampled resolution.
+        bias: ``(C_out,)``, or None for no bias.
+        padding: `conv2d`'s padding, of the upsampled images.
+        impl: `conv2d`'s implementation; both compute the same values and gradients up to
+            float rounding.
+
+    Returns:
+        ``(N, 2H + d, 2W + d, C_out)``, d = -2, 0, 2 for VALID, SAME, FULL.
+    """
+    if kernel.shape[:2] != (3, 3):
+        raise ValueError(f"upsample_conv2d takes 3x3 kernels, got kernel shape {kernel.shape}")
+    if padding not in _PAD:
+        raise ValueError(f"padding must be one of {sorted(_PAD)}, got {padding!r}")
+    if impl not in _CONV_IMPLS:
+        raise ValueError(f"impl must be one of {sorted(_CONV_IMPLS)}, got {impl!r}")
+    pad = _PAD[padding]
+    if impl == "xla" or pad % 2:
+        return conv2d(upsample_nearest_2x(x), kernel, bias, padding=padding, impl=impl)
+    phases = _CONV_IMPLS[impl](x, _phase_kernel(kernel), pad // 2)
+    n, h, w, _ = phases.shape
+    cout = kernel.shape[3]
+    y = phases.reshape(n, h, w, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, 2 * h, 2 * w, cout)
+    return y if bias is None else y + bias
+
+
 class Conv3x3(nn.Module):
     """`conv2d` as a Flax module; its parameters are interchangeable with `nn.Conv(features, (3, 3))`.
 
@@ -255,6 +313,8 @@ class Conv3x3(nn.Module):
         features: output channels.
         padding: `"VALID"`, `"SAME"` or `"FULL"` (`conv2d`).
         impl: `conv2d`'s implementation.
+        upsample: convolve the nearest-2x upsampling of the input (`upsample_conv2d`); the
+            parameters are the same either way.
         use_bias: whether to add a bias.
         dtype: computation dtype; None promotes inputs and parameters like `nn.Conv`.
         param_dtype: parameter dtype.
@@ -264,6 +324,7 @@ class Conv3x3(nn.Module):
     features: int
     padding: Padding = "VALID"
     impl: ConvImpl = "xla"
+    upsample: bool = False
     use_bias: bool = True
     dtype: jnp.dtype | None = None
     param_dtype: jnp.dtype = jnp.float32
@@ -272,7 +333,7 @@ class Conv3x3(nn.Module):
 
     @nn.compact
     def __call__(self, x: Images) -> Images:
-        """Convolves `x` (NHWC) with the module's kernel.
+        """Convolves `x` (NHWC), or its nearest-2x upsampling, with the module's kernel.
 
         Args:
             x: images, NHWC.
@@ -285,7 +346,8 @@ class Conv3x3(nn.Module):
         kernel = self.param("kernel", self.kernel_init, (3, 3, x.shape[-1], self.features), self.param_dtype)
         bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype) if self.use_bias else None
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        return conv2d(x, kernel, bias, padding=self.padding, impl=self.impl)
+        conv = upsample_conv2d if self.upsample else conv2d
+        return conv(x, kernel, bias, padding=self.padding, impl=self.impl)
 
 
 class ConvTranspose3x3(Conv3x3):

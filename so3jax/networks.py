@@ -116,7 +116,8 @@ class _EncoderBlock(nn.Module):
 class _MirrorDecoderBlock(nn.Module):
     """upsample, ELU, FULL conv, ELU, FULL conv: the mirror of `_EncoderBlock`, per-example.
 
-    (The first ELU is applied before the upsampling, which gives the same values.)
+    (The first ELU is applied before the upsampling, which gives the same values; without
+    a mask the upsampling and the first convolution are one `so3jax.layers.upsample_conv2d`.)
 
     A stride-1 VALID transposed 3x3 convolution is a VALID convolution of the input
     padded by 2 ("FULL"): same function class, faster gradients on CPU. Given
@@ -132,10 +133,13 @@ class _MirrorDecoderBlock(nn.Module):
         x, mask = inputs if isinstance(inputs, tuple) else (inputs, None)
         # elu(up(x) * mask) = up(elu(x)) * mask, since ELU is elementwise, upsampling copies
         # and elu(0) = 0: the same values, with ELU on a quarter of the pixels.
-        x = _upsample_nearest_2x(nn.elu(x))
-        x = x if mask is None else x * mask
-        x = nn.elu(Conv3x3(self.features[0], "FULL", impl=self.conv_impl)(x))
-        return carry, Conv3x3(self.features[1], "FULL", impl=self.conv_impl)(x)
+        x = nn.elu(x)
+        if mask is None:
+            # The upsampling and the convolution as one (polyphase with the matmul_vjp impl).
+            x = Conv3x3(self.features[0], "FULL", impl=self.conv_impl, upsample=True)(x)
+        else:
+            x = Conv3x3(self.features[0], "FULL", impl=self.conv_impl)(_upsample_nearest_2x(x) * mask)
+        return carry, Conv3x3(self.features[1], "FULL", impl=self.conv_impl)(nn.elu(x))
 
 
 def pixel_coordinates(image_size: int) -> Float[Array, "h w 2"]:
