@@ -42,6 +42,7 @@ Bias = Float[Array, "out_channels"]
 Padding = Literal["VALID", "SAME", "FULL"]
 ConvImpl = Literal["xla", "matmul_vjp"]
 PoolImpl = Literal["xla", "mask_vjp"]
+EluImpl = Literal["xla", "output_vjp"]
 
 # Zero-padding on each side for a 3x3 kernel: FULL is the padding of a stride-1 VALID
 # transposed convolution, so it maps 8 -> 10 as the decoder's mirror of a VALID conv.
@@ -157,6 +158,45 @@ def conv2d(
         raise ValueError(f"impl must be one of {sorted(_CONV_IMPLS)}, got {impl!r}")
     y = _CONV_IMPLS[impl](x, kernel, _PAD[padding])
     return y if bias is None else y + bias
+
+
+@jax.custom_vjp
+def _elu_output_vjp(x: Images) -> Images:
+    return jax.nn.elu(x)
+
+
+def _elu_output_vjp_fwd(x):
+    y = jax.nn.elu(x)
+    return y, y
+
+
+def _elu_output_vjp_bwd(y, dy):
+    # d elu / dx = 1 for x > 0, exp(x) = elu(x) + 1 otherwise (y > 0 exactly when x > 0):
+    # the output is the residual, which the next convolution keeps anyway.
+    return (dy * jnp.where(y > 0, 1, y + 1),)
+
+
+_elu_output_vjp.defvjp(_elu_output_vjp_fwd, _elu_output_vjp_bwd)
+
+
+def elu(x: Images, *, impl: EluImpl = "xla") -> Images:
+    """`jax.nn.elu`, ``x`` for ``x > 0`` and ``exp(x) - 1`` otherwise.
+
+    Args:
+        x: any array.
+        impl: ``"xla"`` (`jax.nn.elu`, differentiated by JAX: its backward reads ``x`` and
+            recomputes the exponential) or ``"output_vjp"`` (a `jax.custom_vjp` whose
+            backward reads the output alone, ``dx = dy`` where ``y > 0`` and ``dy (y + 1)``
+            elsewhere; reverse mode only).
+
+    Returns:
+        ``elu(x)``, ``x``'s shape and dtype.
+    """
+    if impl == "xla":
+        return jax.nn.elu(x)
+    if impl != "output_vjp":
+        raise ValueError(f"impl must be 'xla' or 'output_vjp', got {impl!r}")
+    return _elu_output_vjp(x)
 
 
 def _max_pool_reshape(x: Images) -> Images:

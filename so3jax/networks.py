@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from so3jax import so3
-from so3jax.layers import Conv3x3, ConvImpl, MaxPool2x2, PoolImpl, max_pool_argmax_mask
+from so3jax.layers import Conv3x3, ConvImpl, MaxPool2x2, PoolImpl, elu, max_pool_argmax_mask
 
 Images = Float[Array, "batch height width 3"]
 Latents = Float[Array, "batch 6"]
@@ -92,6 +92,13 @@ def _upsample_nearest_2x(x: jax.Array) -> jax.Array:
     return jnp.repeat(jnp.repeat(x, 2, axis=-3), 2, axis=-2)
 
 
+def _block_elu(conv_impl: ConvImpl):
+    # The convolution blocks' ELU: with the CPU gradients, one whose backward reads its
+    # output (the next convolution's input, kept anyway) rather than its input.
+    impl = "output_vjp" if conv_impl == "matmul_vjp" else "xla"
+    return lambda x: elu(x, impl=impl)
+
+
 class _EncoderBlock(nn.Module):
     """conv, ELU, conv, ELU, max-pool: per-example, so it may run in chunks (`_per_example`).
 
@@ -105,8 +112,9 @@ class _EncoderBlock(nn.Module):
 
     @nn.compact
     def __call__(self, carry, x):
-        x = nn.elu(Conv3x3(self.features, "VALID", impl=self.conv_impl)(x))
-        x = nn.elu(Conv3x3(self.features, "VALID", impl=self.conv_impl)(x))
+        act = _block_elu(self.conv_impl)
+        x = act(Conv3x3(self.features, "VALID", impl=self.conv_impl)(x))
+        x = act(Conv3x3(self.features, "VALID", impl=self.conv_impl)(x))
         pooled = MaxPool2x2(impl=self.pool_impl)(x)
         if self.with_mask:
             return carry, (pooled, jax.lax.stop_gradient(max_pool_argmax_mask(x)))
@@ -133,13 +141,14 @@ class _MirrorDecoderBlock(nn.Module):
         x, mask = inputs if isinstance(inputs, tuple) else (inputs, None)
         # elu(up(x) * mask) = up(elu(x)) * mask, since ELU is elementwise, upsampling copies
         # and elu(0) = 0: the same values, with ELU on a quarter of the pixels.
-        x = nn.elu(x)
+        act = _block_elu(self.conv_impl)
+        x = act(x)
         if mask is None:
             # The upsampling and the convolution as one (polyphase with the matmul_vjp impl).
             x = Conv3x3(self.features[0], "FULL", impl=self.conv_impl, upsample=True)(x)
         else:
             x = Conv3x3(self.features[0], "FULL", impl=self.conv_impl)(_upsample_nearest_2x(x) * mask)
-        return carry, Conv3x3(self.features[1], "FULL", impl=self.conv_impl)(nn.elu(x))
+        return carry, Conv3x3(self.features[1], "FULL", impl=self.conv_impl)(act(x))
 
 
 def pixel_coordinates(image_size: int) -> Float[Array, "h w 2"]:
