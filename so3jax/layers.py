@@ -17,6 +17,11 @@ computed:
 - `"mask_vjp"` (max-pool): a reshape-max forward and a backward that routes each output's
   cotangent to the *first* maximum of its 2x2 window (row-major), which is exactly the
   convention of XLA's `select_and_scatter` used by `flax.linen.max_pool`.
+- `upsample_conv2d` (a nearest 2x upsampling, then a 3x3 convolution): with
+  `"matmul_vjp"`, computed polyphase, as one 2x2 convolution of the low-resolution input
+  whose four output-channel groups are the four output parities (4/9 of the multiply-adds;
+  the upsampled tensor is never built).
+- `"output_vjp"` (ELU): `jax.nn.elu` forward, with a backward that reads the output alone.
 
 The custom-VJP implementations are reverse-mode only (`jax.grad`, `jax.vjp`); `jax.jvp`
 through them raises, so forward-mode users take `impl="xla"`. BUILD_NOTES.md, "Fast CPU

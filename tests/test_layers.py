@@ -266,3 +266,88 @@ def test_argmax_mask_is_the_gradient_of_xla_max_pool():
     # Max-unpooling with the mask puts each maximum back where it was, zeros elsewhere.
     unpooled = layers.upsample_nearest_2x(layers.max_pool_2x2(x)) * mask
     np.testing.assert_array_equal(unpooled, jnp.where(mask > 0, x, 0.0))
+
+
+def _reference_upsample_conv(x, kernel, bias, padding):
+    # Independent of layers: jnp.repeat for the nearest upsampling, then _reference_conv.
+    return _reference_conv(jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2), kernel, bias, padding)
+
+
+def _upsample_conv_vjp(function, x, kernel, bias):
+    y, vjp = jax.vjp(function, x, kernel, bias)
+    return (y, *vjp(_normal(9, y.shape, y.dtype)))
+
+
+# (batch, height, width, in_channels, out_channels) of the low-resolution input; the
+# kernel-gradient layouts of the polyphase 2x2 convolution (4 C_out output channels):
+# few input channels, and neither side few.
+UPSAMPLE_SHAPES = [(1, 3, 4, 1, 1), (2, 4, 3, 5, 2)]
+
+
+@pytest.mark.parametrize("shape", UPSAMPLE_SHAPES)
+@pytest.mark.parametrize("padding", PADDINGS)
+def test_upsample_conv2d_and_its_gradients_equal_upsampling_then_convolving_in_float64(padding, shape):
+    with jax.enable_x64(True):
+        args = _conv_inputs(shape, jnp.float64)
+        want = _upsample_conv_vjp(lambda *a: _reference_upsample_conv(*a, padding), *args)
+        expected_hw = {"VALID": -2, "SAME": 0, "FULL": 2}[padding] + 2 * np.array(shape[1:3])
+        assert want[0].shape == (shape[0], *expected_hw, shape[4])
+        for impl in CONV_IMPLS:
+            got = _upsample_conv_vjp(functools.partial(layers.upsample_conv2d, padding=padding, impl=impl), *args)
+            for name, g, w in zip(["y", "dx", "dkernel", "dbias"], got, want, strict=True):
+                assert g.dtype == jnp.float64 and g.shape == w.shape, (impl, name)
+                np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12, err_msg=f"{impl} {name}")
+
+
+def test_upsample_conv2d_equals_upsampling_then_convolving_in_float32_at_the_decoders_shape():
+    # The mirror decoder's 12 -> 24 -> 26 layer (16 -> 16 channels), on two images.
+    args = _conv_inputs((2, 12, 12, 16, 16), jnp.float32)
+    want = _upsample_conv_vjp(lambda *a: layers.conv2d(layers.upsample_nearest_2x(a[0]), *a[1:], padding="FULL"), *args)
+    got = _upsample_conv_vjp(lambda *a: layers.upsample_conv2d(*a, padding="FULL", impl="matmul_vjp"), *args)
+    for name, g, w in zip(["y", "dx", "dkernel", "dbias"], got, want, strict=True):
+        assert g.dtype == jnp.float32 and g.shape == w.shape, name
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5 * float(jnp.max(jnp.abs(w))), err_msg=name)
+
+
+def test_upsample_conv2d_gradients_match_finite_differences_and_it_rejects_bad_arguments():
+    with jax.enable_x64(True):
+        args = _conv_inputs((1, 3, 2, 2, 3), jnp.float64, seed=5)
+        for padding, order in [("FULL", 2), ("VALID", 1)]:
+            conv = functools.partial(layers.upsample_conv2d, padding=padding, impl="matmul_vjp")
+            check_grads(conv, args, order=order, modes=["rev"])
+    x, kernel, bias = _conv_inputs((1, 3, 3, 2, 3), jnp.float32)
+    with pytest.raises(ValueError, match="padding"):
+        layers.upsample_conv2d(x, kernel, bias, padding="CIRCULAR")
+    with pytest.raises(ValueError, match="impl"):
+        layers.upsample_conv2d(x, kernel, bias, impl="cudnn")
+    with pytest.raises(ValueError, match="3x3"):
+        layers.upsample_conv2d(x, jnp.zeros((2, 2, 2, 3)), bias)
+
+
+def test_conv3x3_module_with_upsample_has_the_same_parameters_and_convolves_the_upsampled_input():
+    x = _normal(0, (2, 4, 5, 3))
+    plain = layers.Conv3x3(features=4, padding="FULL")
+    params = plain.init(jax.random.PRNGKey(6), layers.upsample_nearest_2x(x))
+    params = jax.tree.map(lambda p: p + 0.1, params)  # a non-zero bias
+    want = plain.apply(params, layers.upsample_nearest_2x(x))
+    for impl in CONV_IMPLS:
+        module = layers.Conv3x3(features=4, padding="FULL", impl=impl, upsample=True)
+        assert jax.tree.map(jnp.shape, module.init(jax.random.PRNGKey(6), x)) == jax.tree.map(jnp.shape, params)
+        np.testing.assert_allclose(module.apply(params, x), want, rtol=1e-5, atol=1e-5, err_msg=impl)
+
+
+def test_elu_output_vjp_equals_jax_elu_and_its_gradient():
+    with jax.enable_x64(True):
+        x = jnp.asarray([-jnp.inf, -800.0, -3.0, -1e-8, 0.0, 1e-8, 2.0, 800.0, jnp.inf], jnp.float64)
+        y, vjp = jax.vjp(lambda x: layers.elu(x, impl="output_vjp"), x)
+        want, want_vjp = jax.vjp(jax.nn.elu, x)
+        np.testing.assert_array_equal(y, want)
+        dy = jnp.arange(1.0, 10.0, dtype=jnp.float64)
+        # exp(x) against elu(x) + 1: the same derivative, one rounding apart.
+        np.testing.assert_allclose(vjp(dy)[0], want_vjp(dy)[0], rtol=1e-15, atol=0)
+        check_grads(
+            lambda x: layers.elu(x, impl="output_vjp"), (_normal(0, (3, 4), jnp.float64),), order=2, modes=["rev"]
+        )
+    np.testing.assert_array_equal(layers.elu(x.astype(jnp.float32)), jax.nn.elu(x.astype(jnp.float32)))
+    with pytest.raises(ValueError, match="impl"):
+        layers.elu(x, impl="selu")

@@ -256,6 +256,29 @@ def test_mirror_decoder_block_is_upsample_then_elu_then_the_two_full_convolution
         np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5 * float(np.abs(w).max()))
 
 
+def test_the_mirror_decoder_gives_the_same_images_and_gradients_with_either_conv_impl():
+    # matmul_vjp runs each block's upsampling and first convolution polyphase and its ELUs
+    # with the output-reading backward; xla upsamples and convolves as written. The same
+    # parameter tree serves both.
+    latents = jax.random.normal(jax.random.key(0), (3, 6))
+    decoders = {impl: networks.Decoder(conv_impl=impl) for impl in ("xla", "matmul_vjp")}
+    variables = decoders["xla"].init(jax.random.key(1), latents, train=False)
+    assert jax.tree.structure(decoders["matmul_vjp"].init(jax.random.key(1), latents, train=False)) == (
+        jax.tree.structure(variables)
+    )
+    cotangent = jax.random.normal(jax.random.key(2), (3, 28, 28, 3))
+
+    def loss(params, impl):
+        images = decoders[impl].apply({**variables, "params": params}, latents, train=False)
+        return jnp.sum(images * cotangent), images
+
+    (_, want), want_grads = jax.value_and_grad(loss, has_aux=True)(variables["params"], "xla")
+    (_, got), got_grads = jax.value_and_grad(loss, has_aux=True)(variables["params"], "matmul_vjp")
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    for g, w in zip(jax.tree.leaves(got_grads), jax.tree.leaves(want_grads), strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5 * float(np.abs(w).max()))
+
+
 @pytest.mark.parametrize("dynamics", ["lstm", "neural_ode"])
 def test_baselines_use_the_latent_mse_and_the_model_its_three_latent_terms(dynamics):
     frames = jax.random.uniform(jax.random.key(1), (2, 4, 28, 28, 3))
