@@ -24,6 +24,7 @@ after the last finished stage.
 """
 
 import dataclasses
+import hashlib
 import io
 import json
 import pathlib
@@ -93,6 +94,48 @@ def _body_arrays(body: splats.SplatBody, prefix: str = "body_") -> dict:
 
 def _body_from(arrays: dict, prefix: str = "body_") -> splats.SplatBody:
     return splats.SplatBody(*(jnp.asarray(arrays[prefix + name]) for name in splats.SplatBody._fields))
+
+
+STAGES = ("search", "refine", "label", "amortise")
+
+
+def stage_settings(spec: PoseInitSpec, train_images: np.ndarray) -> dict[str, dict]:
+    """``{stage: settings}``: what each stage's cached result depends on, JSON-ready.
+
+    A stage depends on its own settings and on every earlier stage's, and on the training
+    frames: ``data`` is the SHA-1 of every training trajectory's first frame (a changed
+    split or dataset changes it).
+
+    Args:
+      spec: sizes of the stages.
+      train_images: ``(N, T, H, W, 3)`` the training split's frames.
+    """
+    first_frames = np.ascontiguousarray(np.asarray(train_images[:, 0]))
+    data = {"data": hashlib.sha1(first_frames.tobytes()).hexdigest(), "train_shape": list(train_images.shape)}
+    search = {**data, "search": dataclasses.asdict(spec.search), "search_trajectories": spec.search_trajectories}
+    refine = {
+        **search, "fit": dataclasses.asdict(spec.fit), "refine_steps": spec.refine_steps,
+        "refine_batch": spec.refine_batch, "refine_learning_rate": spec.refine_learning_rate,
+        "refine_body_learning_rate": spec.refine_body_learning_rate,
+    }  # fmt: skip
+    label = {**refine, "label_trajectories": spec.label_trajectories}
+    amortise = {
+        **label, "amortise_steps": spec.amortise_steps, "amortise_batch": spec.amortise_batch,
+        "amortise_learning_rate": spec.amortise_learning_rate, "roll_augmentation": spec.roll_augmentation,
+    }  # fmt: skip
+    settings = {"search": search, "refine": refine, "label": label, "amortise": amortise}
+    return json.loads(json.dumps(settings))  # tuples as lists, as read back from report.json
+
+
+def _changed_fields(recorded: dict, current: dict) -> list[str]:
+    names = []
+    for name in sorted(set(recorded) | set(current)):
+        old, new = recorded.get(name), current.get(name)
+        if isinstance(old, dict) and isinstance(new, dict):
+            names += [f"{name}.{field}" for field in _changed_fields(old, new)]
+        elif old != new:
+            names.append(name)
+    return names
 
 
 def physical_inertia(matrix: np.ndarray, *, floor: float = 0.02) -> np.ndarray:
@@ -217,6 +260,12 @@ def run_pose_init(
 ) -> tuple[model.Variables, dict]:
     """Stages 1-4 of the module docstring, each cached in ``cache_dir``.
 
+    ``report.json`` records the settings each cached stage was made with
+    (`stage_settings`); a stage whose settings differ from ``spec``'s (or from the
+    training frames') is computed again, and so is every later one, with a line to
+    ``log`` naming the changed fields. A cache from before settings were recorded is
+    reused as it is.
+
     Args:
       spec: sizes of the stages.
       model_spec: the model's spec (time in frames or seconds: ``J`` is scale-free).
@@ -238,14 +287,32 @@ def run_pose_init(
     searched = min(spec.search_trajectories, num_train)
     report_path = cache_dir / "report.json"
     report = json.loads(report_path.read_text()) if report_path.is_file() else {}
+    settings = stage_settings(spec, train_images)
+    recompute = False  # once a stage is computed, every later stage is too
 
     def finish(stage: str, seconds: float, **figures):
-        report[stage] = {"seconds": round(seconds, 1), **figures}
+        nonlocal recompute
+        recompute = True
+        report[stage] = {"seconds": round(seconds, 1), **figures, "settings": settings[stage]}
         atomic.write_bytes(report_path, (json.dumps(report, indent=2) + "\n").encode())
         log(f"pose init: {stage} done in {seconds:.0f} s " + json.dumps(figures))
 
+    def cached(stage: str, load: Callable[[], object]):
+        """The stage's cached result, or None when it is missing or out of date."""
+        if recompute:
+            return None
+        result = load()
+        recorded = report.get(stage, {}).get("settings")
+        if result is not None and recorded is not None and recorded != settings[stage]:
+            log(
+                f"pose init: {stage} in {cache_dir} was made with other settings "
+                f"({', '.join(_changed_fields(recorded, settings[stage]))}); computing it and every later stage again"
+            )
+            return None
+        return result
+
     frames = np.asarray(train_images[:searched], np.float32) / 255.0
-    stage = _load_arrays(cache_dir / "search.npz")
+    stage = cached("search", lambda: _load_arrays(cache_dir / "search.npz"))
     if stage is None:
         tick = time.perf_counter()
         found = pose_search.discover_poses(
@@ -255,7 +322,7 @@ def run_pose_init(
         _save_arrays(cache_dir / "search.npz", **stage)
         finish("search", time.perf_counter() - tick, trajectories=searched, fit_mse=float(found.fit_mse[-1]))
 
-    refined = _load_arrays(cache_dir / "refine.npz")
+    refined = cached("refine", lambda: _load_arrays(cache_dir / "refine.npz"))
     if refined is None:
         tick = time.perf_counter()
         fit = trajectory_fit.fit_trajectories(stage["rotations"], spec.fit, show_progress=show_progress)
@@ -275,7 +342,7 @@ def run_pose_init(
         )  # fmt: skip
     body, fitted_inertia = _body_from(refined), physical_inertia(refined["inertia"])
 
-    labelled = _load_arrays(cache_dir / "label.npz")
+    labelled = cached("label", lambda: _load_arrays(cache_dir / "label.npz"))
     if labelled is None:
         tick = time.perf_counter()
         count = num_train if spec.label_trajectories <= 0 else min(spec.label_trajectories, num_train)
@@ -298,8 +365,9 @@ def run_pose_init(
     count = int(labelled["count"])
 
     amortised_path = cache_dir / "amortised.msgpack"
-    if amortised_path.is_file():
-        variables = flax.serialization.from_bytes(variables, amortised_path.read_bytes())
+    amortised = cached("amortise", lambda: amortised_path.read_bytes() if amortised_path.is_file() else None)
+    if amortised is not None:
+        variables = flax.serialization.from_bytes(variables, amortised)
     else:
         tick = time.perf_counter()
         frames_flat = np.asarray(train_images[:count]).reshape(-1, *train_images.shape[2:])

@@ -1,6 +1,8 @@
 """so3jax.pose_init: the physical projection of J, and a pose-first run end to end with its caches."""
 
 import json
+import logging
+import shutil
 
 import flax.serialization
 import jax
@@ -64,3 +66,40 @@ def test_a_pose_first_run_starts_from_its_stages_and_reuses_them_on_resume(tiny_
         config.training.num_steps = 6
     state = train.train_and_evaluate(config, workdir)
     assert int(jax.device_get(state.step)) == 6
+
+
+def test_stage_settings_carry_every_earlier_stage_and_the_frames():
+    images = np.zeros((3, 4, 8, 8, 3), np.uint8)
+    base = pose_init.stage_settings(pose_init.PoseInitSpec(), images)
+    changed = pose_init.stage_settings(pose_init.PoseInitSpec(refine_steps=7), images)
+    assert changed["search"] == base["search"]
+    assert all(changed[stage] != base[stage] for stage in ("refine", "label", "amortise"))
+    assert pose_init._changed_fields(base["amortise"], changed["amortise"]) == ["refine_steps"]
+    other_frames = images.copy()
+    other_frames[1, 0, 2, 2, 0] = 1
+    moved = pose_init.stage_settings(pose_init.PoseInitSpec(), other_frames)
+    assert pose_init._changed_fields(base["search"], moved["search"]) == ["data"]
+
+
+def test_a_changed_setting_recomputes_its_stage_and_every_later_one(tiny_dataset, tmp_path, monkeypatch, caplog):
+    config = test_config.get_config()
+    with config.unlocked():
+        config.dataset.path = str(tiny_dataset)
+        config.model.time_unit = "frames"
+        config.training.num_steps = 1
+        config.pose_init.update(TINY_POSE_INIT)
+    first = tmp_path / "first"
+    train.train_and_evaluate(config, first)
+    before = json.loads((first / train.POSE_INIT_DIR / "report.json").read_text())
+    second = tmp_path / "second"
+    shutil.copytree(first / train.POSE_INIT_DIR, second / train.POSE_INIT_DIR)
+    with config.unlocked():
+        config.pose_init.refine_steps = 51
+    monkeypatch.setattr(pose_search, "discover_poses", lambda *a, **k: pytest.fail("the search ran again"))
+    with caplog.at_level(logging.WARNING):
+        train.train_and_evaluate(config, second)
+    assert "refine in" in caplog.text and "other settings (refine_steps)" in caplog.text
+    after = json.loads((second / train.POSE_INIT_DIR / "report.json").read_text())
+    assert after["search"] == before["search"]  # reused
+    for stage in ("refine", "label", "amortise"):
+        assert after[stage]["settings"]["refine_steps"] == 51, stage
