@@ -31,15 +31,23 @@ def test_physical_inertia_keeps_a_physical_j_and_mends_a_degenerate_one():
     np.testing.assert_allclose(np.abs(mended_axes.T @ axes), np.eye(3), atol=1e-9)  # the same axes
 
 
-def test_a_pose_first_run_starts_from_its_stages_and_reuses_them_on_resume(tiny_dataset, tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def pose_first_run(tiny_dataset, tmp_path_factory):
+    """A tiny pose-first run of 4 steps: ``(config, workdir, final state)``, shared by the tests below."""
     config = test_config.get_config()
     with config.unlocked():
         config.dataset.path = str(tiny_dataset)
         config.model.time_unit = "frames"
         config.training.num_steps = 4
         config.pose_init.update(TINY_POSE_INIT)
-    workdir = tmp_path / "run"
+    workdir = tmp_path_factory.mktemp("pose_first") / "run"
     state = train.train_and_evaluate(config, workdir)
+    return config, workdir, state
+
+
+def test_a_pose_first_run_starts_from_its_stages_and_reuses_them_on_resume(pose_first_run, monkeypatch):
+    config, workdir, state = pose_first_run
+    config = config.copy_and_resolve_references()
     cache = workdir / train.POSE_INIT_DIR
     report = json.loads((cache / "report.json").read_text())
     assert set(report) == {"search", "refine", "label", "amortise"}
@@ -81,20 +89,15 @@ def test_stage_settings_carry_every_earlier_stage_and_the_frames():
     assert pose_init._changed_fields(base["search"], moved["search"]) == ["data"]
 
 
-def test_a_changed_setting_recomputes_its_stage_and_every_later_one(tiny_dataset, tmp_path, monkeypatch, caplog):
-    config = test_config.get_config()
-    with config.unlocked():
-        config.dataset.path = str(tiny_dataset)
-        config.model.time_unit = "frames"
-        config.training.num_steps = 1
-        config.pose_init.update(TINY_POSE_INIT)
-    first = tmp_path / "first"
-    train.train_and_evaluate(config, first)
+def test_a_changed_setting_recomputes_its_stage_and_every_later_one(pose_first_run, tmp_path, monkeypatch, caplog):
+    config, first, _ = pose_first_run
+    config = config.copy_and_resolve_references()
     before = json.loads((first / train.POSE_INIT_DIR / "report.json").read_text())
     second = tmp_path / "second"
     shutil.copytree(first / train.POSE_INIT_DIR, second / train.POSE_INIT_DIR)
     with config.unlocked():
         config.pose_init.refine_steps = 51
+        config.training.num_steps = 1
     monkeypatch.setattr(pose_search, "discover_poses", lambda *a, **k: pytest.fail("the search ran again"))
     with caplog.at_level(logging.WARNING):
         train.train_and_evaluate(config, second)
