@@ -226,6 +226,7 @@ def pose_init_spec_from_config(config: ml_collections.ConfigDict) -> pose_init.P
 
 def recipe_from_config(config: ml_collections.ConfigDict, total_steps: int) -> train_step.Recipe:
     """The `Recipe` (loss weights, warm-up, learning rates) of a config."""
+    pose_first = config.get("pose_init") is not None and bool(config.pose_init.enabled)
     return train_step.Recipe(
         weights=LossWeights(**{name: float(config.loss_weights[name]) for name in LossWeights._fields}),
         ae_warmup_steps=int(config.recipe.ae_warmup_steps),
@@ -235,9 +236,8 @@ def recipe_from_config(config: ml_collections.ConfigDict, total_steps: int) -> t
         lr_schedule=config.optimizer.lr_schedule,
         lr_warmup_steps=int(config.optimizer.lr_warmup_steps),
         total_steps=total_steps,
-        hold_dynamics=config.get("pose_init") is not None
-        and bool(config.pose_init.enabled)
-        and bool(config.pose_init.get("hold_inertia", False)),
+        hold_dynamics=pose_first and bool(config.pose_init.get("hold_inertia", False)),
+        hold_encoder=pose_first and bool(config.pose_init.get("hold_encoder", False)),
     )
 
 

@@ -42,6 +42,8 @@ class Recipe:
       total_steps: length of the run (for the cosine schedule).
       hold_dynamics: leave the dynamics parameters where they start (the pose-first
         start's fitted ``J``, `so3jax.pose_init`): their group gets no update.
+      hold_encoder: leave the encoder's parameters where they start (the pose-first
+        start's amortised encoder); its batch statistics still follow the batches.
     """
 
     weights: LossWeights = LossWeights()
@@ -53,6 +55,7 @@ class Recipe:
     lr_warmup_steps: int = 0
     total_steps: int = 1
     hold_dynamics: bool = False
+    hold_encoder: bool = False
 
 
 @flax.struct.dataclass
@@ -90,7 +93,7 @@ def _schedule(peak: float, recipe: Recipe) -> optax.Schedule:
 
 
 def make_optimizer(recipe: Recipe) -> optax.GradientTransformation:
-    """Adam with one learning rate for the encoder and decoder, one for the dynamics (or none: held).
+    """Adam with one learning rate for the encoder and decoder, one for the dynamics; a held group gets none.
 
     Args:
       recipe: learning rates and schedule.
@@ -100,18 +103,23 @@ def make_optimizer(recipe: Recipe) -> optax.GradientTransformation:
       dynamics group is whichever of `so3jax.model.DYNAMICS_PARAMS` the tree holds.
     """
     dynamics_keys = set(model.DYNAMICS_PARAMS.values())
-    labels = lambda params: {key: ("dynamics" if key in dynamics_keys else "networks") for key in params}  # noqa: E731
-    return optax.multi_transform(
-        {
-            "networks": optax.adam(_schedule(recipe.learning_rate_networks, recipe)),
-            "dynamics": (
-                optax.set_to_zero()
-                if recipe.hold_dynamics
-                else optax.adam(_schedule(recipe.learning_rate_dynamics, recipe))
-            ),
-        },
-        labels,
-    )
+
+    def labels(params):
+        def label(key):
+            if key in dynamics_keys:
+                return "dynamics"
+            return "held" if (key == "encoder" and recipe.hold_encoder) else "networks"
+
+        return {key: label(key) for key in params}
+
+    dynamics = optax.adam(_schedule(recipe.learning_rate_dynamics, recipe))
+    groups = {
+        "networks": optax.adam(_schedule(recipe.learning_rate_networks, recipe)),
+        "dynamics": optax.set_to_zero() if recipe.hold_dynamics else dynamics,
+    }
+    if recipe.hold_encoder:  # a group only when used: other runs' optimiser state keeps its shape
+        groups["held"] = optax.set_to_zero()
+    return optax.multi_transform(groups, labels)
 
 
 def loss_weights_at(step: jax.Array, recipe: Recipe) -> LossWeights:

@@ -106,3 +106,21 @@ def test_a_changed_setting_recomputes_its_stage_and_every_later_one(pose_first_r
     assert after["search"] == before["search"]  # reused
     for stage in ("refine", "label", "amortise"):
         assert after[stage]["settings"]["refine_steps"] == 51, stage
+
+
+def test_hold_encoder_leaves_the_amortised_encoder_and_trains_the_decoder(pose_first_run, tmp_path):
+    config, first, _ = pose_first_run
+    config = config.copy_and_resolve_references()
+    second = tmp_path / "held"
+    shutil.copytree(first / train.POSE_INIT_DIR, second / train.POSE_INIT_DIR)
+    with config.unlocked():
+        config.pose_init.hold_encoder = True
+        config.training.num_steps = 3
+    state = train.train_and_evaluate(config, second)
+    stored = flax.serialization.msgpack_restore((second / train.POSE_INIT_DIR / "amortised.msgpack").read_bytes())
+    same = jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)), stored["params"]["encoder"],
+                        jax.device_get(state.params["encoder"]))  # fmt: skip
+    assert all(jax.tree.leaves(same))
+    moved = jax.tree.map(lambda a, b: np.abs(np.asarray(a) - np.asarray(b)).max(), stored["params"]["decoder"],
+                         jax.device_get(state.params["decoder"]))  # fmt: skip
+    assert max(jax.tree.leaves(moved)) > 0
