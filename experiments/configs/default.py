@@ -124,9 +124,10 @@ def get_config() -> ml_collections.ConfigDict:
     # Keep the stages' J through the fine-tuning (the paper's losses moved it away from the
     # truth: BUILD_NOTES.md, "Learning: pose discovery").
     config.pose_init.hold_inertia = True
-    # Keep the amortised encoder through the fine-tuning too (the paper's losses moved its
-    # poses from 0.15 to 0.38 rad on the uniform prism while the pixels improved).
-    config.pose_init.hold_encoder = False
+    # Keep the amortised encoder through the fine-tuning too: the paper's losses moved its
+    # poses from 0.15 to 0.38 rad on the uniform prism; held, validation 30-step MSE 40.9
+    # against 49.3 (BUILD_NOTES.md, "Learning: pose discovery").
+    config.pose_init.hold_encoder = True
 
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3
