@@ -136,6 +136,15 @@ _CONV_IMPLS: dict[str, Callable[[Images, Kernel3x3, int], Images]] = {
 }
 
 
+def _check_conv_arguments(name: str, kernel: Kernel3x3, padding: str, impl: str) -> None:
+    if kernel.shape[:2] != (3, 3):
+        raise ValueError(f"{name} takes 3x3 kernels, got kernel shape {kernel.shape}")
+    if padding not in _PAD:
+        raise ValueError(f"padding must be one of {sorted(_PAD)}, got {padding!r}")
+    if impl not in _CONV_IMPLS:
+        raise ValueError(f"impl must be one of {sorted(_CONV_IMPLS)}, got {impl!r}")
+
+
 def conv2d(
     x: Images, kernel: Kernel3x3, bias: Bias | None = None, *, padding: Padding = "VALID", impl: ConvImpl = "xla"
 ) -> Images:
@@ -155,12 +164,7 @@ def conv2d(
     Returns:
         The convolved images, `(N, H', W', C_out)`.
     """
-    if kernel.shape[:2] != (3, 3):
-        raise ValueError(f"conv2d takes 3x3 kernels, got kernel shape {kernel.shape}")
-    if padding not in _PAD:
-        raise ValueError(f"padding must be one of {sorted(_PAD)}, got {padding!r}")
-    if impl not in _CONV_IMPLS:
-        raise ValueError(f"impl must be one of {sorted(_CONV_IMPLS)}, got {impl!r}")
+    _check_conv_arguments("conv2d", kernel, padding, impl)
     y = _CONV_IMPLS[impl](x, kernel, _PAD[padding])
     return y if bias is None else y + bias
 
@@ -335,12 +339,7 @@ def upsample_conv2d(
     Returns:
         ``(N, 2H + d, 2W + d, C_out)``, d = -2, 0, 2 for VALID, SAME, FULL.
     """
-    if kernel.shape[:2] != (3, 3):
-        raise ValueError(f"upsample_conv2d takes 3x3 kernels, got kernel shape {kernel.shape}")
-    if padding not in _PAD:
-        raise ValueError(f"padding must be one of {sorted(_PAD)}, got {padding!r}")
-    if impl not in _CONV_IMPLS:
-        raise ValueError(f"impl must be one of {sorted(_CONV_IMPLS)}, got {impl!r}")
+    _check_conv_arguments("upsample_conv2d", kernel, padding, impl)
     pad = _PAD[padding]
     if impl == "xla" or pad % 2:
         return conv2d(upsample_nearest_2x(x), kernel, bias, padding=padding, impl=impl)

@@ -96,9 +96,6 @@ def _body_from(arrays: dict, prefix: str = "body_") -> splats.SplatBody:
     return splats.SplatBody(*(jnp.asarray(arrays[prefix + name]) for name in splats.SplatBody._fields))
 
 
-STAGES = ("search", "refine", "label", "amortise")
-
-
 def stage_settings(spec: PoseInitSpec, train_images: np.ndarray) -> dict[str, dict]:
     """``{stage: settings}``: what each stage's cached result depends on, JSON-ready.
 
@@ -177,8 +174,9 @@ def amortise(
     a frame whose pose one image cannot tell (a cube seen face-on, up to its four-fold
     symmetry) costs the regression its angle, not its square, so it pulls the other
     frames' fit less (BUILD_NOTES.md, "Learning: pose discovery", measured with the
-    geodesic angle itself, whose gradient is unbounded at zero; the chord is smooth). Both learning rates decay on a cosine from ``spec.amortise_learning_rate``
-    to 1 % of it. With ``spec.roll_augmentation`` the encoder's frames (and targets) are
+    geodesic angle itself, whose gradient is unbounded at zero; the chord is smooth).
+    Both learning rates decay on a cosine from ``spec.amortise_learning_rate`` to 1 % of
+    it. With ``spec.roll_augmentation`` the encoder's frames (and targets) are
     rolled by a random angle (`so3jax.augment`); the decoder always learns unrolled frames,
     since a bilinear roll is a render only to about 1e-3 of pixel MSE.
 

@@ -98,15 +98,20 @@ def test_conv2d_gradients_match_finite_differences(impl):
             check_grads(conv, args, order=order, modes=["rev"])
 
 
-def test_conv2d_without_bias_and_invalid_arguments():
+def test_conv2d_without_bias():
     x, kernel, bias = _conv_inputs((1, 6, 6, 2, 3), jnp.float32)
     np.testing.assert_allclose(layers.conv2d(x, kernel) + bias, layers.conv2d(x, kernel, bias), rtol=1e-6)
+
+
+@pytest.mark.parametrize("conv", [layers.conv2d, layers.upsample_conv2d], ids=["conv2d", "upsample_conv2d"])
+def test_convolutions_reject_bad_arguments(conv):
+    x, kernel, bias = _conv_inputs((1, 6, 6, 2, 3), jnp.float32)
     with pytest.raises(ValueError, match="padding"):
-        layers.conv2d(x, kernel, bias, padding="CIRCULAR")
+        conv(x, kernel, bias, padding="CIRCULAR")
     with pytest.raises(ValueError, match="impl"):
-        layers.conv2d(x, kernel, bias, impl="cudnn")
-    with pytest.raises(ValueError, match="3x3"):
-        layers.conv2d(x, jnp.zeros((5, 5, 2, 3)), bias)
+        conv(x, kernel, bias, impl="cudnn")
+    with pytest.raises(ValueError, match=f"{conv.__name__} takes 3x3"):
+        conv(x, jnp.zeros((5, 5, 2, 3)), bias)
 
 
 @pytest.mark.parametrize("impl", CONV_IMPLS[1:])
@@ -309,19 +314,12 @@ def test_upsample_conv2d_equals_upsampling_then_convolving_in_float32_at_the_dec
         np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5 * float(jnp.max(jnp.abs(w))), err_msg=name)
 
 
-def test_upsample_conv2d_gradients_match_finite_differences_and_it_rejects_bad_arguments():
+def test_upsample_conv2d_gradients_match_finite_differences():
     with jax.enable_x64(True):
         args = _conv_inputs((1, 3, 2, 2, 3), jnp.float64, seed=5)
         for padding, order in [("FULL", 2), ("VALID", 1)]:
             conv = functools.partial(layers.upsample_conv2d, padding=padding, impl="matmul_vjp")
             check_grads(conv, args, order=order, modes=["rev"])
-    x, kernel, bias = _conv_inputs((1, 3, 3, 2, 3), jnp.float32)
-    with pytest.raises(ValueError, match="padding"):
-        layers.upsample_conv2d(x, kernel, bias, padding="CIRCULAR")
-    with pytest.raises(ValueError, match="impl"):
-        layers.upsample_conv2d(x, kernel, bias, impl="cudnn")
-    with pytest.raises(ValueError, match="3x3"):
-        layers.upsample_conv2d(x, jnp.zeros((2, 2, 2, 3)), bias)
 
 
 def test_conv3x3_module_with_upsample_has_the_same_parameters_and_convolves_the_upsampled_input():
