@@ -45,6 +45,19 @@ def main(argv):
         print(f"  {split} pixel MSE x1e3 over frames {result['protocol']['scored_frames']}: {cells}")
     latent = result["latent"]
     print(f"  latent speed {latent['encoded_rad_per_frame']:.4f} rad/frame (truth {latent['true_rad_per_frame']:.4f})")
+    pose = latent["alignment"]
+    print(
+        f"  pose residual {pose['residual_rad']:.3f} rad (median {pose['residual_median_rad']:.3f}), "
+        f"{100 * pose['fraction_within_0.2_rad']:.1f} % of test frames within 0.2 rad"
+    )
+    for row in pose.get("by_face_on_view", []):
+        if row["mean_rad"] is not None:
+            low, high = row["face_on_deg"]
+            print(
+                f"    {low:g}-{high:g} deg from face-on: {100 * row['fraction_of_frames']:.1f} % of frames, "
+                f"residual {row['mean_rad']:.3f} rad, {100 * row['fraction_within_0.2_rad']:.1f} % within 0.2, "
+                f"{100 * row['share_of_misses']:.1f} % of the misses"
+            )
     if "inertia" in latent:
         learned = ", ".join(f"{x:.3f}" for x in latent["inertia"]["learned_normalised_moments"])
         true = ", ".join(f"{x:.3f}" for x in latent["inertia"]["true_normalised_moments"])

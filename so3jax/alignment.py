@@ -128,3 +128,67 @@ def compare_inertia(learned: np.ndarray, true: np.ndarray, body: np.ndarray | No
         cosines = np.clip(np.abs(np.sum(learned_axes * true_axes, axis=0)), 0.0, 1.0)
         report["axis_angles_deg"] = np.degrees(np.arccos(cosines)).tolist()
     return report
+
+
+# Bins of a frame's angle from the nearest face-on view, degrees (a box's widest view, along a
+# body diagonal, is arctan(sqrt(2)) = 54.7 degrees from every face normal).
+FACE_ON_BINS_DEG = (0.0, 10.0, 20.0, 30.0, 55.0)
+
+
+def face_on_angles_deg(true_rotations: np.ndarray, view_axis: np.ndarray) -> np.ndarray:
+    """Each frame's angle between the viewing axis and the body's nearest face normal, degrees.
+
+    The viewing axis in the body frame is ``R^T v``; its largest absolute component is the
+    cosine to the nearest of the six face normals ``+-e_i``. At 0 degrees the camera sees
+    one face alone, which a box's symmetries about the viewing axis leave unchanged (a
+    half turn for a rectangle, a quarter turn for a square face): the frame's pose is then
+    not a function of its image.
+
+    Args:
+      true_rotations: ``(..., 3, 3)`` body-to-world rotations.
+      view_axis: ``(3,)`` the viewing axis in the world frame (either sign).
+
+    Returns:
+      ``(...)`` angles in [0, 54.74] degrees.
+    """
+    view = np.asarray(view_axis, np.float64)
+    view = view / np.linalg.norm(view)
+    body_view = np.einsum("...ji,j->...i", np.asarray(true_rotations, np.float64), view)
+    return np.degrees(np.arccos(np.clip(np.max(np.abs(body_view), axis=-1), 0.0, 1.0)))
+
+
+def residual_by_view(
+    angles_rad: np.ndarray, true_rotations: np.ndarray, view_axis: np.ndarray, *, bins_deg=FACE_ON_BINS_DEG
+) -> list[dict]:
+    """The alignment residual of frames grouped by how face-on the camera sees the body.
+
+    Args:
+      angles_rad: ``(N, T)`` `FrameAlignment.angles_rad`.
+      true_rotations: ``(N, T, 3, 3)`` the frames' true rotations.
+      view_axis: ``(3,)`` the camera's viewing axis in the world frame.
+      bins_deg: increasing bin edges of `face_on_angles_deg`.
+
+    Returns:
+      One dict a bin: ``face_on_deg`` (its edges), ``fraction_of_frames``, and over its
+      frames ``mean_rad``, ``median_rad``, ``fraction_within_0.2_rad`` and
+      ``share_of_misses`` (its part of all frames beyond 0.2 rad); the statistics are
+      None for an empty bin.
+    """
+    angles = np.asarray(angles_rad, np.float64).reshape(-1)
+    face_on = face_on_angles_deg(true_rotations, view_axis).reshape(-1)
+    if angles.shape != face_on.shape:
+        raise ValueError(f"angles_rad has {angles.size} frames, true_rotations {face_on.size}")
+    misses = max(int(np.sum(angles >= 0.2)), 1)
+    rows = []
+    for low, high in zip(bins_deg[:-1], bins_deg[1:], strict=True):
+        inside = (face_on >= low) & (face_on < high)
+        chosen = angles[inside]
+        rows.append({
+            "face_on_deg": [float(low), float(high)],
+            "fraction_of_frames": float(np.mean(inside)),
+            "mean_rad": float(np.mean(chosen)) if chosen.size else None,
+            "median_rad": float(np.median(chosen)) if chosen.size else None,
+            "fraction_within_0.2_rad": float(np.mean(chosen < 0.2)) if chosen.size else None,
+            "share_of_misses": float(np.sum(chosen >= 0.2) / misses),
+        })  # fmt: skip
+    return rows

@@ -209,6 +209,12 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
         "true_rad_per_frame": float(true_speed),
         "speed_ratio": float(encoded_speed / true_speed),
     }
+    camera = dataset.metadata.get("camera") or {}
+    if "position" in camera and "looks_at" in camera:
+        view_axis = np.subtract(camera["position"], camera["looks_at"])
+        report["alignment"]["by_face_on_view"] = alignment.residual_by_view(
+            frame_alignment.angles_rad, true_rotations, view_axis
+        )
     curves = {
         "aligned_true_rotations": frame_alignment.world @ true_rotations[0] @ frame_alignment.body.T,
     }

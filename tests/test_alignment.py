@@ -75,3 +75,35 @@ def test_compare_inertia_reports_the_error_of_an_isotropic_guess():
     np.testing.assert_allclose(report["true_normalised_moments"], [1 / 6, 2 / 6, 3 / 6])
     np.testing.assert_allclose(report["relative_error"], [1.0, 0.0, 1 / 3], atol=1e-12)
     assert "axis_angles_deg" not in report
+
+
+def test_face_on_angle_is_the_angle_to_the_nearest_face_normal():
+    # About the viewing axis (world z) the camera keeps seeing the +z face: 0 degrees.
+    about_view = ScipyRotation.from_rotvec(np.outer(np.linspace(-3, 3, 7), [0.0, 0.0, 1.0])).as_matrix()
+    np.testing.assert_allclose(alignment.face_on_angles_deg(about_view, [0, 0, 2.0]), 0.0, atol=1e-9)
+    # Tilted by theta about x, the nearest normal is theta away up to 45 degrees, then 90 - theta.
+    tilts = np.radians([5.0, 30.0, 44.0, 60.0])
+    tilted = ScipyRotation.from_rotvec(np.outer(tilts, [1.0, 0.0, 0.0])).as_matrix()
+    np.testing.assert_allclose(alignment.face_on_angles_deg(tilted, [0, 0, -1.0]), [5.0, 30.0, 44.0, 30.0], atol=1e-9)
+    # A body diagonal along the view: every face normal is arccos(1/sqrt(3)) away.
+    diagonal = ScipyRotation.align_vectors([[0, 0, 1.0]], [[1, 1, 1.0]])[0].as_matrix()
+    np.testing.assert_allclose(
+        alignment.face_on_angles_deg(diagonal, [0, 0, 1.0]), np.degrees(np.arccos(1 / np.sqrt(3))), atol=1e-6
+    )
+
+
+def test_residual_by_view_bins_frames_by_face_on_angle():
+    # Frames 5, 15 and 40 degrees from face-on, two of each, with known residuals.
+    tilts = np.radians([5.0, 5.0, 15.0, 15.0, 40.0, 40.0])
+    rotations = ScipyRotation.from_rotvec(np.outer(tilts, [0.0, 1.0, 0.0])).as_matrix().reshape(2, 3, 3, 3)
+    angles = np.array([3.0, 0.1, 0.3, 0.1, 0.05, 0.05]).reshape(2, 3)
+    rows = alignment.residual_by_view(angles, rotations, [0.0, 0.0, 1.0])
+    assert [row["face_on_deg"] for row in rows] == [[0.0, 10.0], [10.0, 20.0], [20.0, 30.0], [30.0, 55.0]]
+    np.testing.assert_allclose([row["fraction_of_frames"] for row in rows], [1 / 3, 1 / 3, 0.0, 1 / 3])
+    first, second, empty, last = rows
+    assert first["mean_rad"] == pytest.approx(1.55) and first["fraction_within_0.2_rad"] == 0.5
+    assert second["median_rad"] == pytest.approx(0.2) and second["share_of_misses"] == 0.5
+    assert empty["mean_rad"] is None and empty["share_of_misses"] == 0.0
+    assert last["fraction_within_0.2_rad"] == 1.0 and last["share_of_misses"] == 0.0
+    with pytest.raises(ValueError, match="angles_rad has 5 frames"):
+        alignment.residual_by_view(angles.reshape(-1)[:5], rotations, [0.0, 0.0, 1.0])

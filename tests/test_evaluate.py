@@ -134,6 +134,13 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     )
     assert len(inertia["axis_angles_deg"]) == 3
     assert "momentum" in result["latent"] and result["latent"]["true_rad_per_frame"] > 0
+    # The residual by how face-on the camera sees the box: bins that cover every test frame.
+    by_view = result["latent"]["alignment"]["by_face_on_view"]
+    assert len(by_view) == 4 and sum(row["fraction_of_frames"] for row in by_view) == pytest.approx(1)
+    assert sum(row["share_of_misses"] for row in by_view) == pytest.approx(
+        1 if result["latent"]["alignment"]["fraction_within_0.2_rad"] < 1 else 0
+    )
+    assert "pose residual" in stdout and "deg from face-on" in stdout
     # The validation split's latent report (what recipes are chosen on) has the same keys.
     assert set(result["latent_val"]) == set(result["latent"])
     assert result["latent_val"]["inertia"]["learned_normalised_moments"] == inertia["learned_normalised_moments"]
