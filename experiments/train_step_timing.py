@@ -1,5 +1,11 @@
 """The train step as training builds it, compiled and timed: shared by the benchmarks.
 
+`CompiledTrainStep` is the paper-architecture step (`so3jax.train_step.make_train_step`)
+on the default recipe, or, through `CompiledTrainStep.from_config`, on any config's spec
+and recipe (`experiments/configs/pose.py`: the pose-first fine-tuning step).
+`CompiledAmortiseStep` is the pose-first amortise step
+(`so3jax.pose_init.make_amortise_step`, the step `so3jax.pose_init.amortise` trains with).
+
 No flags and no XLA set-up here: the entry points (`experiments.benchmark_train_step`,
 `experiments.benchmark_reference`, `experiments.benchmark_variants`,
 `experiments.profile_train_step`) call `experiments.xla_cpu.add_training_flags` before
@@ -11,14 +17,23 @@ import time
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
 from experiments.configs import default
-from so3jax import data, model, train, train_step
+from so3jax import data, model, pose_init, train, train_step
 
 # Encoder (in, out, output side) and mirror decoder convolutions at 28 x 28.
 _ENCODER_CONVS = ((3, 16, 26), (16, 16, 24), (16, 32, 10), (32, 32, 8))
 _MIRROR_CONVS = ((32, 32, 10), (32, 16, 12), (16, 16, 26), (16, 3, 28))
+
+
+def stand_in_dataset(image_size: int = 28, dt: float = 1e-3) -> data.RigidBodyDataset:
+    """A one-frame dataset of ``image_size`` frames at ``dt``: only these two enter a model spec."""
+    return data.RigidBodyDataset(
+        images=np.zeros((1, 1, image_size, image_size, 3), np.uint8), rotations=np.zeros((1, 1, 3, 3)),
+        angular_momentum=np.zeros((1, 1, 3)), metadata={"dt": dt},
+    )  # fmt: skip
 
 
 def training_spec(
@@ -37,12 +52,7 @@ def training_spec(
     config.model.decoder_kind = decoder_kind
     config.model.conv_impl, config.model.pool_impl = conv_impl, pool_impl
     config.model.conv_chunk_size = conv_chunk_size
-    # Only the image size and dt of a dataset enter the spec.
-    stand_in = data.RigidBodyDataset(
-        images=np.zeros((1, 1, 28, 28, 3), np.uint8), rotations=np.zeros((1, 1, 3, 3)),
-        angular_momentum=np.zeros((1, 1, 3)), metadata={"dt": 1e-3},
-    )  # fmt: skip
-    return train.model_spec_from_config(config, stand_in)
+    return train.model_spec_from_config(config, stand_in_dataset())
 
 
 def conv_gflop_per_step(spec: model.ModelSpec, batch_size: int, seq_len: int) -> float:
@@ -67,30 +77,11 @@ def matmul_gflops(size: int = 1024, repeats: int = 10) -> float:
     return 2 * size**3 / statistics.median(times) / 1e9
 
 
-class CompiledTrainStep:
-    """A compiled train step of the default recipe on one fixed batch of windows.
-
-    Attributes:
-      compile_seconds: wall time of ``lower(...).compile()``.
-    """
-
-    def __init__(self, spec: model.ModelSpec, windows: jax.Array):
-        recipe = train_step.Recipe()
-        optimizer = train_step.make_optimizer(recipe)
-        self.state = train_step.init_train_state(spec, optimizer, key=jax.random.key(0))
-        self.windows = windows
-        step = jax.jit(train_step.make_train_step(spec, optimizer, recipe), donate_argnums=(0,))
-        start = time.perf_counter()
-        self.compiled = step.lower(self.state, windows, jax.random.key(0)).compile()
-        self.compile_seconds = time.perf_counter() - start
-        self.index = 0
+class _TimedSteps:
+    """`time_steps` over a subclass's ``step()``, which runs one step to completion."""
 
     def step(self) -> dict:
-        """Runs one step to completion; returns its metrics (on the device)."""
-        self.state, metrics = self.compiled(self.state, self.windows, jax.random.key(self.index))
-        self.index += 1
-        jax.block_until_ready((self.state, metrics))
-        return metrics
+        raise NotImplementedError
 
     def time_steps(self, count: int) -> list[float]:
         """Wall seconds of ``count`` steps, one by one."""
@@ -100,3 +91,120 @@ class CompiledTrainStep:
             self.step()
             times.append(time.perf_counter() - begin)
         return times
+
+
+class CompiledTrainStep(_TimedSteps):
+    """A compiled train step on one fixed batch of windows: the default recipe, or a config's.
+
+    Attributes:
+      spec: the model spec.
+      recipe: the recipe the optimiser and the loss weights come from.
+      state: the train state (donated to each step, replaced by its result).
+      compile_seconds: wall time of ``lower(...).compile()``.
+    """
+
+    def __init__(self, spec: model.ModelSpec, windows: jax.Array, recipe: train_step.Recipe | None = None):
+        """Builds the state and compiles the step.
+
+        Args:
+          spec: the model spec.
+          windows: ``(B, T, H, W, 3)`` float frames in [0, 1], the batch of every step.
+          recipe: the recipe; `so3jax.train_step.Recipe`'s defaults when None.
+        """
+        self.spec = spec
+        self.recipe = train_step.Recipe() if recipe is None else recipe
+        optimizer = train_step.make_optimizer(self.recipe)
+        self.state = train_step.init_train_state(spec, optimizer, key=jax.random.key(0))
+        self.windows = windows
+        step = jax.jit(train_step.make_train_step(spec, optimizer, self.recipe), donate_argnums=(0,))
+        start = time.perf_counter()
+        self.compiled = step.lower(self.state, windows, jax.random.key(0)).compile()
+        self.compile_seconds = time.perf_counter() - start
+        self.index = 0
+
+    @classmethod
+    def from_config(
+        cls, config: ml_collections.ConfigDict, windows: jax.Array, *, dt: float = 1e-3
+    ) -> "CompiledTrainStep":
+        """The step `so3jax.train.train_and_evaluate` builds from ``config``, on ``windows``.
+
+        The spec is `so3jax.train.model_spec_from_config` on frames of the windows' size
+        at ``dt`` (unused when ``config.model.time_unit`` is ``"frames"``), the recipe
+        `so3jax.train.recipe_from_config` with ``config.training.num_steps`` steps: with
+        `experiments/configs/pose.py` that is the pose-first fine-tuning step, time in
+        frames, four RK4 substeps, the encoder and ``J`` held (``optax.set_to_zero``).
+        The state starts from freshly initialised variables, not from a pose-first start:
+        the same shapes, so the same cost.
+
+        Args:
+          config: a training config (``config.training.num_steps`` must be positive).
+          windows: ``(B, T, H, W, 3)`` float frames in [0, 1].
+          dt: the stand-in dataset's frame interval.
+
+        Returns:
+          The compiled step.
+        """
+        total_steps = int(config.training.num_steps)
+        if total_steps <= 0:
+            raise ValueError(f"config.training.num_steps must be positive to time its recipe, got {total_steps}")
+        spec = train.model_spec_from_config(config, stand_in_dataset(int(windows.shape[2]), dt))
+        return cls(spec, windows, train.recipe_from_config(config, total_steps))
+
+    def step(self) -> dict:
+        """Runs one step to completion; returns its metrics (on the device)."""
+        self.state, metrics = self.compiled(self.state, self.windows, jax.random.key(self.index))
+        self.index += 1
+        jax.block_until_ready((self.state, metrics))
+        return metrics
+
+
+class CompiledAmortiseStep(_TimedSteps):
+    """The pose-first amortise step (`so3jax.pose_init.make_amortise_step`) of a config, compiled.
+
+    The step `so3jax.pose_init.amortise` runs: ``config.pose_init.amortise_batch`` frames
+    drawn from ``frames``, each encoded (and regressed onto its rotation) and decoded
+    from its rotation, then one Adam update of the encoder and the decoder. The model
+    spec and the stage's sizes come from ``config`` as in training
+    (`so3jax.train.model_spec_from_config`, `so3jax.train.pose_init_spec_from_config`);
+    the variables are freshly initialised (same shapes, so the same cost).
+
+    Attributes:
+      spec: the model spec.
+      pose_spec: the stage sizes.
+      compile_seconds: wall time of ``lower(...).compile()``.
+    """
+
+    def __init__(self, config: ml_collections.ConfigDict, frames: np.ndarray, targets: np.ndarray, *, dt: float = 1e-3):
+        """Builds the step and compiles it.
+
+        Args:
+          config: a training config with a ``pose_init`` section.
+          frames: ``(n, H, W, 3)`` uint8 frames to draw batches from.
+          targets: ``(n, 3, 3)`` their rotations.
+          dt: the stand-in dataset's frame interval (unused with time in frames).
+        """
+        self.spec = train.model_spec_from_config(config, stand_in_dataset(int(frames.shape[1]), dt))
+        self.pose_spec = train.pose_init_spec_from_config(config)
+        variables = model.init_variables(self.spec, key=jax.random.key(0))
+        self.amortise = pose_init.make_amortise_step(self.pose_spec, self.spec, variables, frames, targets)
+        self.params, self.batch_stats, self.opt_state = self.amortise.start(variables)
+        start = time.perf_counter()
+        self.compiled = self.amortise.step.lower(
+            self.params, self.batch_stats, self.opt_state, jax.random.key(0)
+        ).compile()
+        self.compile_seconds = time.perf_counter() - start
+        self.index = 0
+
+    @property
+    def batch_size(self) -> int:
+        """Frames a step (each encoded once and decoded once)."""
+        return self.pose_spec.amortise_batch
+
+    def step(self) -> dict:
+        """Runs one step to completion; returns ``{"rotation_loss_rad", "reconstruction_mse"}`` (on the device)."""
+        self.params, self.batch_stats, self.opt_state, angle, mse = self.compiled(
+            self.params, self.batch_stats, self.opt_state, jax.random.key(self.index)
+        )
+        self.index += 1
+        jax.block_until_ready((self.params, self.batch_stats, self.opt_state))
+        return {"rotation_loss_rad": angle, "reconstruction_mse": mse}

@@ -30,6 +30,7 @@ import json
 import pathlib
 import time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import flax.serialization
 import jax
@@ -157,6 +158,115 @@ def physical_inertia(matrix: np.ndarray, *, floor: float = 0.02) -> np.ndarray:
     return (axes * eigenvalues) @ axes.T
 
 
+class AmortiseBatch(NamedTuple):
+    """One batch of the amortise step.
+
+    Attributes:
+      images: ``(B, H, W, 3)`` float frames in [0, 1]: the decoder's targets.
+      rotations: ``(B, 3, 3)`` their rotations: the decoder's inputs.
+      encoder_images: the encoder's inputs (``images``, rolled with ``roll_augmentation``).
+      encoder_rotations: the encoder's targets (``rotations``, rolled likewise).
+    """
+
+    images: jax.Array
+    rotations: jax.Array
+    encoder_images: jax.Array
+    encoder_rotations: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class AmortiseStep:
+    """The amortise stage's optimiser, batch, loss and jitted step (`make_amortise_step`).
+
+    Attributes:
+      optimizer: Adam on a cosine decay from ``spec.amortise_learning_rate`` to 1 % of it
+        over ``spec.amortise_steps``.
+      sample: ``key -> AmortiseBatch``: ``spec.amortise_batch`` frames drawn uniformly
+        with replacement (and their roll angles).
+      loss: ``(params, batch_stats, batch) -> (loss, (batch_stats, mean angle, MSE))``;
+        ``params`` is ``{"encoder", "decoder"}``.
+      step: jitted ``(params, batch_stats, opt_state, key) -> (params, batch_stats,
+        opt_state, mean angle, MSE)``: `sample`, then one Adam step on `loss`.
+    """
+
+    optimizer: optax.GradientTransformation
+    sample: Callable[[jax.Array], AmortiseBatch]
+    loss: Callable
+    step: Callable
+
+    def start(self, variables: model.Variables) -> tuple[dict, dict, optax.OptState]:
+        """``(params, batch_stats, opt_state)`` of `step` from model variables.
+
+        Args:
+          variables: model variables; their encoder and decoder are trained.
+
+        Returns:
+          The encoder and decoder parameters, the batch statistics and a fresh optimiser state.
+        """
+        params = {"encoder": variables["params"]["encoder"], "decoder": variables["params"]["decoder"]}
+        return params, variables["batch_stats"], self.optimizer.init(params)
+
+
+def make_amortise_step(
+    spec: PoseInitSpec,
+    model_spec: model.ModelSpec,
+    variables: model.Variables,
+    frames: np.ndarray,
+    targets: np.ndarray,
+) -> AmortiseStep:
+    """The step `amortise` trains with (its docstring gives the loss).
+
+    Args:
+      spec: sizes (``amortise_batch``, ``amortise_steps``, ``amortise_learning_rate``,
+        ``roll_augmentation``).
+      model_spec: the model's spec.
+      variables: model variables; their parameters other than the encoder's and the
+        decoder's (``J``) enter the loss as they are.
+      frames: ``(n, H, W, 3)`` uint8 frames.
+      targets: ``(n, 3, 3)`` their rotations.
+
+    Returns:
+      The `AmortiseStep`.
+    """
+    schedule = optax.cosine_decay_schedule(spec.amortise_learning_rate, max(1, spec.amortise_steps), alpha=0.01)
+    optimizer = optax.adam(schedule)
+    frames = jnp.asarray(frames)
+    targets = jnp.asarray(targets, jnp.float32)
+    base_params = variables["params"]
+
+    def sample(step_key: jax.Array) -> AmortiseBatch:
+        index_key, angle_key = jax.random.split(step_key)
+        index = jax.random.randint(index_key, (spec.amortise_batch,), 0, frames.shape[0])
+        images, rotations = frames[index].astype(jnp.float32) / 255.0, targets[index]
+        if not spec.roll_augmentation:
+            return AmortiseBatch(images, rotations, images, rotations)
+        angles = jax.random.uniform(angle_key, (spec.amortise_batch,), minval=-jnp.pi, maxval=jnp.pi)
+        return AmortiseBatch(
+            images, rotations, augment.roll_images(images, angles), augment.roll_rotations(rotations, angles)
+        )
+
+    def loss(params, batch_stats, batch: AmortiseBatch):
+        full = {"params": {**base_params, **params}, "batch_stats": batch_stats}
+        encoded, encoder_stats = model.encode(model_spec, full, batch.encoder_images, train=True)
+        decoded, decoder_stats = model.decode(model_spec, full, batch.rotations, train=True)
+        chordal = jnp.sqrt(jnp.sum((encoded - batch.encoder_rotations) ** 2, axis=(-2, -1)) + 1e-8)
+        reconstruction = jnp.mean((decoded - batch.images) ** 2)
+        stats = {"encoder": encoder_stats, "decoder": decoder_stats}
+        # chord = 2 sqrt(2) sin(theta / 2), reported as the angle.
+        angle = 2.0 * jnp.arcsin(jnp.clip(chordal / (2.0 * jnp.sqrt(2.0)), 0.0, 1.0))
+        return jnp.mean(chordal) + reconstruction, (stats, jnp.mean(angle), reconstruction)
+
+    @jax.jit
+    def step(params, batch_stats, opt_state, step_key):
+        (_, (stats, rotation_loss, reconstruction)), grads = jax.value_and_grad(loss, has_aux=True)(
+            params, batch_stats, sample(step_key)
+        )
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), stats, opt_state, rotation_loss, reconstruction
+
+    return AmortiseStep(optimizer=optimizer, sample=sample, loss=loss, step=step)
+
+
 def amortise(
     spec: PoseInitSpec,
     model_spec: model.ModelSpec,
@@ -178,7 +288,8 @@ def amortise(
     Both learning rates decay on a cosine from ``spec.amortise_learning_rate`` to 1 % of
     it. With ``spec.roll_augmentation`` the encoder's frames (and targets) are
     rolled by a random angle (`so3jax.augment`); the decoder always learns unrolled frames,
-    since a bilinear roll is a render only to about 1e-3 of pixel MSE.
+    since a bilinear roll is a render only to about 1e-3 of pixel MSE. The step is
+    `make_amortise_step`'s; step ``i`` draws its batch with ``fold_in(key, i)``.
 
     Args:
       spec: sizes.
@@ -193,44 +304,12 @@ def amortise(
       ``(variables, {"rotation_loss_rad", "reconstruction_mse"})``: the last 100 steps'
       mean angle between encoded and target rotations, and mean decoder MSE.
     """
-    networks = {"encoder": variables["params"]["encoder"], "decoder": variables["params"]["decoder"]}
-    schedule = optax.cosine_decay_schedule(spec.amortise_learning_rate, max(1, spec.amortise_steps), alpha=0.01)
-    optimizer = optax.adam(schedule)
-    frames = jnp.asarray(frames)
-    targets = jnp.asarray(targets, jnp.float32)
-
-    def loss_fn(params, batch_stats, images, rotations, encoder_images, encoder_rotations):
-        full = {"params": {**variables["params"], **params}, "batch_stats": batch_stats}
-        encoded, encoder_stats = model.encode(model_spec, full, encoder_images, train=True)
-        decoded, decoder_stats = model.decode(model_spec, full, rotations, train=True)
-        chordal = jnp.sqrt(jnp.sum((encoded - encoder_rotations) ** 2, axis=(-2, -1)) + 1e-8)
-        reconstruction = jnp.mean((decoded - images) ** 2)
-        stats = {"encoder": encoder_stats, "decoder": decoder_stats}
-        # chord = 2 sqrt(2) sin(theta / 2), reported as the angle.
-        angle = 2.0 * jnp.arcsin(jnp.clip(chordal / (2.0 * jnp.sqrt(2.0)), 0.0, 1.0))
-        return jnp.mean(chordal) + reconstruction, (stats, jnp.mean(angle), reconstruction)
-
-    @jax.jit
-    def step(params, batch_stats, opt_state, step_key):
-        index_key, angle_key = jax.random.split(step_key)
-        index = jax.random.randint(index_key, (spec.amortise_batch,), 0, frames.shape[0])
-        images, rotations = frames[index].astype(jnp.float32) / 255.0, targets[index]
-        encoder_images, encoder_rotations = images, rotations
-        if spec.roll_augmentation:
-            angles = jax.random.uniform(angle_key, (spec.amortise_batch,), minval=-jnp.pi, maxval=jnp.pi)
-            encoder_images = augment.roll_images(images, angles)
-            encoder_rotations = augment.roll_rotations(rotations, angles)
-        (_, (stats, rotation_loss, reconstruction)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            params, batch_stats, images, rotations, encoder_images, encoder_rotations
-        )
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), stats, opt_state, rotation_loss, reconstruction
-
-    params, batch_stats, opt_state = networks, variables["batch_stats"], optimizer.init(networks)
+    amortise_step = make_amortise_step(spec, model_spec, variables, frames, targets)
+    params, batch_stats, opt_state = amortise_step.start(variables)
     history = []
     progress = tqdm(range(spec.amortise_steps), desc="amortise", unit="step", disable=not show_progress)
     for index in progress:
-        params, batch_stats, opt_state, rotation_loss, reconstruction = step(
+        params, batch_stats, opt_state, rotation_loss, reconstruction = amortise_step.step(
             params, batch_stats, opt_state, jax.random.fold_in(key, index)
         )
         if index % 50 == 0 or index >= spec.amortise_steps - 100:
