@@ -6,12 +6,13 @@ import shutil
 
 import flax.serialization
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 from experiments.configs import test as test_config
-from so3jax import inertia, pose_init, pose_search, train
+from so3jax import inertia, model, pose_init, pose_search, train
 
 TINY_POSE_INIT = dict(
     enabled=True, search_trajectories=2, grid_size=256, num_neighbours=8, num_splats=16, search_rounds=2,
@@ -124,3 +125,71 @@ def test_hold_encoder_leaves_the_amortised_encoder_and_trains_the_decoder(pose_f
     moved = jax.tree.map(lambda a, b: np.abs(np.asarray(a) - np.asarray(b)).max(), stored["params"]["decoder"],
                          jax.device_get(state.params["decoder"]))  # fmt: skip
     assert max(jax.tree.leaves(moved)) > 0
+
+
+def test_the_amortise_step_is_the_chordal_regression_plus_the_decoder_mse_under_adam():
+    model_spec = model.ModelSpec()
+    variables = jax.jit(lambda key: model.init_variables(model_spec, key=key))(jax.random.key(0))
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (6, 28, 28, 3), dtype=np.uint8)
+    targets = ScipyRotation.random(6, random_state=1).as_matrix().astype(np.float32)
+    spec = pose_init.PoseInitSpec(amortise_steps=1, amortise_batch=4, amortise_learning_rate=1e-3)
+    key = jax.random.key(3)
+    built = pose_init.make_amortise_step(spec, model_spec, variables, frames, targets)
+    batch = jax.device_get(built.sample(jax.random.fold_in(key, 0)))  # the batch of amortise's step 0
+    for image, rotation in zip(batch.images, batch.rotations, strict=True):  # each frame with its own rotation
+        drawn = int(np.argmin(np.abs(frames / 255.0 - image).sum(axis=(1, 2, 3))))
+        np.testing.assert_allclose(image, frames[drawn] / 255.0, atol=1e-7)
+        np.testing.assert_array_equal(rotation, targets[drawn])
+    params, batch_stats, _ = built.start(variables)
+    loss, (_, angle, mse) = jax.jit(built.loss)(params, batch_stats, batch)
+
+    # The reference: the encoder's angle to each target from scipy, its chord 2 sqrt(2) sin(theta / 2), the MSE.
+    (encoded, encoder_stats), (decoded, decoder_stats) = jax.jit(
+        lambda images, rotations: (
+            model.encode(model_spec, variables, images, train=True),
+            model.decode(model_spec, variables, rotations, train=True),
+        )
+    )(batch.encoder_images, batch.rotations)
+    theta = (
+        ScipyRotation.from_matrix(np.asarray(encoded, np.float64)).inv()
+        * ScipyRotation.from_matrix(np.asarray(batch.encoder_rotations, np.float64))
+    ).magnitude()
+    expected_mse = np.mean((np.asarray(decoded, np.float64) - batch.images) ** 2)
+    np.testing.assert_allclose(loss, np.mean(2 * np.sqrt(2) * np.sin(theta / 2)) + expected_mse, rtol=1e-5)
+    np.testing.assert_allclose(angle, theta.mean(), atol=1e-4)
+    np.testing.assert_allclose(mse, expected_mse, rtol=1e-5)
+
+    # amortise's one step is Adam's first, at the peak rate: -lr g / (|g| + eps).
+    trained, figures = pose_init.amortise(spec, model_spec, variables, frames, targets, key=key, show_progress=False)
+    np.testing.assert_allclose(figures["rotation_loss_rad"], theta.mean(), atol=1e-4)
+
+    def reference_loss(networks):
+        full = {"params": {**variables["params"], **networks}, "batch_stats": variables["batch_stats"]}
+        rotations, _ = model.encode(model_spec, full, batch.encoder_images, train=True)
+        images, _ = model.decode(model_spec, full, batch.rotations, train=True)
+        chords = jnp.linalg.norm((rotations - batch.encoder_rotations).reshape(-1, 9), axis=-1)
+        return jnp.mean(chords) + jnp.mean((images - batch.images) ** 2)
+
+    grads = jax.jit(jax.grad(reference_loss))(params)
+    for name in ("encoder", "decoder"):
+        for moved, start, grad in zip(
+            jax.tree.leaves(trained["params"][name]),
+            jax.tree.leaves(params[name]),
+            jax.tree.leaves(grads[name]),
+            strict=True,
+        ):
+            grad = np.asarray(grad, np.float64)
+            clear = np.abs(grad) > 1e-5  # well above float32 rounding of g, where -lr g / (|g| + eps) is stable
+            step = np.asarray(moved, np.float64) - np.asarray(start, np.float64)
+            np.testing.assert_allclose(step[clear], -1e-3 * grad[clear] / (np.abs(grad[clear]) + 1e-8), rtol=2e-4)
+            assert np.all(np.abs(step) <= 1e-3 + 1e-6)  # Adam's first step is at most lr (float32 rounding aside)
+    np.testing.assert_array_equal(
+        np.asarray(trained["params"]["inertia"]), np.asarray(variables["params"]["inertia"])
+    )  # J is not the stage's to train
+    # The batch statistics are the batch's, as the networks' train mode leaves them.
+    jax.tree.map(
+        lambda got, want: np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7),
+        jax.device_get(trained["batch_stats"]),
+        jax.device_get({"encoder": encoder_stats, "decoder": decoder_stats}),
+    )
