@@ -114,7 +114,8 @@ class CompiledTrainStep(_TimedSteps):
         self.spec = spec
         self.recipe = train_step.Recipe() if recipe is None else recipe
         optimizer = train_step.make_optimizer(self.recipe)
-        self.state = train_step.init_train_state(spec, optimizer, key=jax.random.key(0))
+        # Jitted, as training makes it (an eager init runs every layer op by op: seconds).
+        self.state = jax.jit(lambda key: train_step.init_train_state(spec, optimizer, key=key))(jax.random.key(0))
         self.windows = windows
         step = jax.jit(train_step.make_train_step(spec, optimizer, self.recipe), donate_argnums=(0,))
         start = time.perf_counter()
@@ -185,7 +186,7 @@ class CompiledAmortiseStep(_TimedSteps):
         """
         self.spec = train.model_spec_from_config(config, stand_in_dataset(int(frames.shape[1]), dt))
         self.pose_spec = train.pose_init_spec_from_config(config)
-        variables = model.init_variables(self.spec, key=jax.random.key(0))
+        variables = jax.jit(lambda key: model.init_variables(self.spec, key=key))(jax.random.key(0))
         self.amortise = pose_init.make_amortise_step(self.pose_spec, self.spec, variables, frames, targets)
         self.params, self.batch_stats, self.opt_state = self.amortise.start(variables)
         start = time.perf_counter()
