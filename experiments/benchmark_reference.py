@@ -1,7 +1,7 @@
 """so3jax's train step against the paper's public PyTorch code, side by side: images/s and their ratio.
 
     python -m experiments.benchmark_reference --reference=PATH/TO/LearningSO3fromImages \
-        --torch_python=PATH/TO/TORCH_ENV/bin/python [--shapes=256x10,32x5] [--rounds=5] [--steps=2]
+        --torch_python=PATH/TO/TORCH_ENV/bin/python [--shapes=256x10,32x5] [--rounds=5] [--steps=2] [--pose_first]
 
 A benchmark, not a test, and nothing in the suite needs its inputs. ``--reference`` is a
 checkout of the paper's public code (github.com/jjmason687/LearningSO3fromImages) that
@@ -22,6 +22,28 @@ each side, every round times ``--steps`` steps of each shape on one side then th
 (the order alternates between rounds), so a change of machine load hits both. It prints
 per shape the median step and images/s (``B * T`` frames a step) of each side, the ratio
 of medians, and the median of the per-round ratios (the figure that load shifts least).
+
+``--pose_first`` also times the two steps the pose-first method (`so3jax.pose_init`,
+`experiments/configs/pose.py`) spends its training time in, built as training builds
+them (`experiments.train_step_timing`):
+
+- **fine-tune**: the paper's train step with the pose config's spec and recipe
+  (`so3jax.train.model_spec_from_config`, `so3jax.train.recipe_from_config`: time in
+  frames, 4 RK4 substeps a frame, the encoder and ``J`` held by ``optax.set_to_zero``) at
+  the config's batch ``B x T`` = 32 x 10, on the same windows as the paper's step at that
+  shape; an image is one of the ``B * T`` window frames, as above.
+- **amortise**: `so3jax.pose_init.make_amortise_step` (the step of
+  `so3jax.pose_init.amortise`) with the config's ``amortise_batch`` = 64 frames a step,
+  drawn from 4096 uniform random frames with random rotations; an image is one encoded
+  frame (each is also decoded once, from its rotation: 64 encoded and 64 decoded images a
+  step, against the window step's ``B T`` encoded and ``B (2 T - 1)`` decoded).
+
+Both are compared with the paper's step at the pose config's shape (``32x10``, added to
+``--shapes`` when missing): their images/s over the paper's images/s at 32 x 10, as a
+ratio of medians and as the median of per-round ratios. In every round they are timed
+right beside the paper-architecture step and the paper's step of that shape (order
+``so3jax, fine-tune, amortise, paper``, reversed every other round), after compiling and
+two warm-up steps each. Without the flag none of this runs and the output is as before.
 """
 
 import os
@@ -53,7 +75,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
-from experiments.train_step_timing import CompiledTrainStep, training_spec  # noqa: E402
+from experiments.configs import pose  # noqa: E402
+from experiments.train_step_timing import CompiledAmortiseStep, CompiledTrainStep, training_spec  # noqa: E402
+from so3jax import so3  # noqa: E402
 
 _REFERENCE = flags.DEFINE_string("reference", None, "checkout of the paper's public code", required=True)
 _TORCH_PYTHON = flags.DEFINE_string("torch_python", None, "python of an environment with CPU torch", required=True)
@@ -62,6 +86,12 @@ _ROUNDS = flags.DEFINE_integer("rounds", 5, "interleaved rounds")
 _STEPS = flags.DEFINE_integer("steps", 2, "timed steps a side, a shape and a round")
 _THREADS = flags.DEFINE_integer("threads", 0, "cores for both sides (0: every core this process may use)")
 _SEED = flags.DEFINE_integer("seed", 0, "seed of the random windows")
+_POSE_FIRST = flags.DEFINE_boolean(
+    "pose_first", False, "also time the pose-first fine-tuning and amortise steps (experiments/configs/pose.py)"
+)
+
+# Frames the amortise step draws its batches from: only a gather of its batch reads them.
+AMORTISE_POOL = 4096
 
 WORKER = pathlib.Path(__file__).with_name("reference_torch_worker.py")
 
@@ -144,10 +174,67 @@ def report(shapes: list[tuple[int, int]], seconds: dict) -> None:
     print("ratio: so3jax images/s over the paper's (> 1: so3jax is faster).")
 
 
+def pose_report(shape: tuple[int, int], steps: dict, seconds: dict) -> None:
+    """Prints the pose-first steps' medians and rates, and their ratio to the paper's step at ``shape``.
+
+    Args:
+      shape: the paper's step they are compared with (the pose config's batch x frames).
+      steps: ``{"fine-tune": CompiledTrainStep, "amortise": CompiledAmortiseStep}``.
+      seconds: the timed rounds: ``seconds[side][shape name]`` a list of rounds, each a list of
+        step times; the pose-first sides are ``"fine-tune"`` and ``"amortise"``, filed under ``shape``.
+    """
+    batch, frames = shape
+    name = f"{batch}x{frames}"
+    paper_rounds = seconds["paper"][name]
+    paper_rate = batch * frames / statistics.median(t for r in paper_rounds for t in r)
+    images = {"fine-tune": batch * frames, "amortise": steps["amortise"].batch_size}
+    print(
+        f"pose-first steps (experiments/configs/pose.py) against the paper's step at {name} "
+        f"({paper_rate:.1f} images/s):"
+    )
+    print(
+        f"{'step':>22s} {'images':>6s} {'s a step':>9s} {'img/s':>8s} {'ratio':>6s}"
+        f" {'per-round ratio (median, min-max)':>34s}"
+    )
+    for side, label in (("fine-tune", f"fine-tune {name}"), ("amortise", f"amortise {images['amortise']} frames")):
+        rounds = seconds[side][name]
+        step_s = statistics.median(t for r in rounds for t in r)
+        ratios = [
+            images[side] / statistics.median(own) / (batch * frames / statistics.median(paper))
+            for own, paper in zip(rounds, paper_rounds, strict=True)
+        ]
+        print(
+            f"{label:>22s} {images[side]:6d} {step_s:9.3f} {images[side] / step_s:8.1f} "
+            f"{images[side] / step_s / paper_rate:6.2f} {statistics.median(ratios):14.2f} "
+            f"({min(ratios):.2f}-{max(ratios):.2f})"
+        )
+    print(
+        "images: fine-tune, the B*T window frames a step (as above); amortise, the frames a step encodes (each also "
+        "decoded once, from its rotation). ratio: the step's images/s over the paper's step's (> 1: faster)."
+    )
+
+
+def _pose_steps(config, windows: np.ndarray, seed: int) -> dict:
+    """The pose-first fine-tuning step on ``windows`` and the amortise step on random frames, compiled."""
+    rng = np.random.default_rng(seed)
+    pool = rng.integers(0, 256, size=(AMORTISE_POOL, 28, 28, 3), dtype=np.uint8)
+    targets = np.asarray(so3.quaternion_to_rotation(jnp.asarray(rng.normal(size=(AMORTISE_POOL, 4)), jnp.float32)))
+    return {
+        "fine-tune": CompiledTrainStep.from_config(config, jnp.asarray(windows)),
+        "amortise": CompiledAmortiseStep(config, pool, targets),
+    }
+
+
 def main(argv):
     del argv
     check_inputs()
     shapes = [parse_shape(text) for text in _SHAPES.value]
+    pose_config = pose.get_config() if _POSE_FIRST.value else None
+    pose_shape = None
+    if pose_config is not None:
+        pose_shape = (int(pose_config.training.batch_size), int(pose_config.training.seq_len))
+        if pose_shape not in shapes:
+            shapes.append(pose_shape)  # the paper's step the pose-first steps are compared with
     spec = training_spec()
     load_before = os.getloadavg()
     worker = TorchWorker(_TORCH_PYTHON.value, _REFERENCE.value, _CORES)
@@ -159,7 +246,7 @@ def main(argv):
         )
         for shim in worker.info["shims"]:
             print(f"import shim: {shim}")
-        steps = {}
+        steps, pose_steps = {}, {}
         with tempfile.TemporaryDirectory() as tmp:
             rng = np.random.default_rng(_SEED.value)
             for batch, frames in shapes:
@@ -174,16 +261,35 @@ def main(argv):
                     f"so3jax {np.round(jax_losses, 4).tolist()}, paper {np.format_float_scientific(torch_losses[-1], 3)}"
                     " (different initial weights, inertia and dt handling: only the cost is compared)"
                 )
-        seconds = {"so3jax": {}, "paper": {}}
+                if (batch, frames) == pose_shape:
+                    pose_steps = _pose_steps(pose_config, windows, _SEED.value + 1)
+                    tuned, amortised = pose_steps["fine-tune"], pose_steps["amortise"]
+                    tuned_losses = [float(tuned.step()["total"]) for _ in range(2)]
+                    angles = [float(amortised.step()["rotation_loss_rad"]) for _ in range(2)]
+                    print(
+                        f"pose-first (experiments/configs/pose.py): fine-tune {name} (time in "
+                        f"{pose_config.model.time_unit}, {tuned.spec.rk4_substeps} RK4 substeps, encoder held {tuned.recipe.hold_encoder}, "
+                        f"J held {tuned.recipe.hold_dynamics}) compiled in {tuned.compile_seconds:.1f} s, warm-up "
+                        f"losses {np.round(tuned_losses, 4).tolist()}; amortise {amortised.batch_size} frames a step "
+                        f"(from {AMORTISE_POOL} random frames) compiled in {amortised.compile_seconds:.1f} s, warm-up "
+                        f"angles {np.round(angles, 3).tolist()} rad"
+                    )
+        seconds = {"so3jax": {}, "paper": {}, "fine-tune": {}, "amortise": {}}
         for index in range(_ROUNDS.value):
             for batch, frames in shapes:
                 name = f"{batch}x{frames}"
-                sides = ["so3jax", "paper"] if index % 2 == 0 else ["paper", "so3jax"]
+                sides = ["so3jax", "paper"]
+                if (batch, frames) == pose_shape:
+                    sides = ["so3jax", "fine-tune", "amortise", "paper"]
+                if index % 2:
+                    sides.reverse()
                 for side in sides:
                     if side == "so3jax":
                         timed = steps[name].time_steps(_STEPS.value)
-                    else:
+                    elif side == "paper":
                         timed = worker.request(op="time", name=name, steps=_STEPS.value)["seconds"]
+                    else:
+                        timed = pose_steps[side].time_steps(_STEPS.value)
                     seconds[side].setdefault(name, []).append(timed)
     finally:
         worker.close()
@@ -192,6 +298,8 @@ def main(argv):
         f"{load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after, on {os.cpu_count()} CPUs"
     )
     report(shapes, seconds)
+    if pose_shape is not None:
+        pose_report(pose_shape, pose_steps, seconds)
 
 
 if __name__ == "__main__":
