@@ -6,7 +6,9 @@ Trains the paper's encoder alone on a pose-first run's cached labels
 (``WORKDIR/pose_init/label.npz``, so3jax/pose_init.py: every labelled training frame with
 its fitted rotation) and every 1000 steps prints the encoder's alignment residual
 (so3jax.alignment, the figure `experiments.evaluate` reports) on 40 validation and 40
-training trajectories against the dataset's true rotations, with its quantiles. Equal
+training trajectories against the dataset's true rotations, with its quantiles, and the
+validation frames' share within 0.2 rad by how face-on the camera sees the box
+(`so3jax.alignment.residual_by_view`). Equal
 train and validation figures mean the encoder underfits rather than overfits; a long tail
 of large angles is frames whose pose one image cannot tell. It reads the true rotations,
 so it is a measurement of the encoder and its loss, never a way to train the model.
@@ -70,6 +72,8 @@ def main(argv):
         name: (jnp.asarray(np.asarray(dataset.images[index[:40]]), jnp.float32) / 255.0, dataset.rotations[index[:40]])
         for name, index in (("val", split["val"]), ("train", train))
     }
+    camera = dataset.metadata.get("camera") or {}
+    view_axis = np.subtract(camera["position"], camera["looks_at"]) if "position" in camera else None
     on_cpu = jax.default_backend() == "cpu"
     spec = model.ModelSpec(
         image_size=size, frame_dt=1.0, conv_impl="matmul_vjp" if on_cpu else "xla",
@@ -122,6 +126,13 @@ def main(argv):
                     f" | {name}: mean {angles.mean():.3f} median {np.median(angles):.3f} rad, "
                     f"within 0.2 {np.mean(angles < 0.2):.2f}, quantiles {QUANTILES} {quantiles}"
                 )
+                if name == "val" and view_axis is not None:
+                    rows = alignment.residual_by_view(angles, np.asarray(truth, np.float64), view_axis)
+                    line += ", within 0.2 by degrees from face-on " + " ".join(
+                        f"{row['face_on_deg'][0]:g}-{row['face_on_deg'][1]:g}: {row['fraction_within_0.2_rad']:.2f}"
+                        for row in rows
+                        if row["mean_rad"] is not None
+                    )
             print(line, flush=True)
 
 
