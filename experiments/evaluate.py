@@ -45,6 +45,13 @@ def main(argv):
         print(f"  {split} pixel MSE x1e3 over frames {result['protocol']['scored_frames']}: {cells}")
     latent = result["latent"]
     print(f"  latent speed {latent['encoded_rad_per_frame']:.4f} rad/frame (truth {latent['true_rad_per_frame']:.4f})")
+    clear = latent.get("speed_clear_of_face_on")
+    if clear and clear["speed_ratio"] is not None:
+        print(
+            f"    over the truth: {latent['speed_ratio']:.3f} on all pairs, {clear['speed_ratio']:.3f} on the "
+            f"{100 * clear['fraction_of_pairs']:.0f} % of pairs more than {clear['clear_deg']:g} deg from face-on, "
+            f"median over median {clear['median_speed_ratio']:.3f}"
+        )
     pose = latent["alignment"]
     print(
         f"  pose residual {pose['residual_rad']:.3f} rad (median {pose['residual_median_rad']:.3f}), "

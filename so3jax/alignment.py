@@ -192,3 +192,36 @@ def residual_by_view(
             "share_of_misses": float(np.sum(chosen >= 0.2) / misses),
         })  # fmt: skip
     return rows
+
+
+def speed_clear_of_face_on(
+    encoded: np.ndarray, true_rotations: np.ndarray, view_axis: np.ndarray, *, clear_deg: float = 20.0
+) -> dict:
+    """The latent's speed against the truth on the frame pairs the camera sees clear of face-on.
+
+    An encoder that cannot tell a face-on frame's pose (`face_on_angles_deg`) may jump by
+    a symmetry of the face there, up to pi rad in one frame, which the mean speed of all
+    pairs counts; the pairs whose two frames are both more than ``clear_deg`` from face-on
+    measure the speed where the images do fix the pose.
+
+    Args:
+      encoded: ``(N, T, 3, 3)`` encoded rotations.
+      true_rotations: ``(N, T, 3, 3)`` the frames' true rotations.
+      view_axis: ``(3,)`` the camera's viewing axis in the world frame.
+      clear_deg: the least angle from face-on of both frames of a kept pair.
+
+    Returns:
+      ``clear_deg``, ``fraction_of_pairs`` kept, ``speed_ratio`` (mean encoded over mean
+      true angle a frame, on the kept pairs; None if none is kept) and
+      ``median_speed_ratio`` (median over median, all pairs).
+    """
+    encoded_speed = np.linalg.norm(body_increments(np.asarray(encoded, np.float64)), axis=-1)
+    true_speed = np.linalg.norm(body_increments(np.asarray(true_rotations, np.float64)), axis=-1)
+    face_on = face_on_angles_deg(true_rotations, view_axis)
+    clear = (face_on[:, :-1] > clear_deg) & (face_on[:, 1:] > clear_deg)
+    return {
+        "clear_deg": float(clear_deg),
+        "fraction_of_pairs": float(np.mean(clear)),
+        "speed_ratio": float(encoded_speed[clear].mean() / true_speed[clear].mean()) if clear.any() else None,
+        "median_speed_ratio": float(np.median(encoded_speed) / np.median(true_speed)),
+    }

@@ -215,6 +215,7 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
         report["alignment"]["by_face_on_view"] = alignment.residual_by_view(
             frame_alignment.angles_rad, true_rotations, view_axis
         )
+        report["speed_clear_of_face_on"] = alignment.speed_clear_of_face_on(encoded, true_rotations, view_axis)
     curves = {
         "aligned_true_rotations": frame_alignment.world @ true_rotations[0] @ frame_alignment.body.T,
     }

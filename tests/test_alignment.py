@@ -107,3 +107,20 @@ def test_residual_by_view_bins_frames_by_face_on_angle():
     assert last["fraction_within_0.2_rad"] == 1.0 and last["share_of_misses"] == 0.0
     with pytest.raises(ValueError, match="angles_rad has 5 frames"):
         alignment.residual_by_view(angles.reshape(-1)[:5], rotations, [0.0, 0.0, 1.0])
+
+
+def test_speed_clear_of_face_on_leaves_out_the_pairs_that_touch_a_face_on_frame():
+    # A body turning about world x through face-on (tilt 0) at 0.1 rad a frame.
+    tilts = np.linspace(-0.45, 0.45, 10)
+    true = ScipyRotation.from_rotvec(np.outer(tilts, [1.0, 0.0, 0.0])).as_matrix()[None]
+    # The encoder gets every frame right except one face-on one (|tilt| = 0.05 rad, 2.9 deg),
+    # which it turns by the face's half-turn symmetry about the viewing axis.
+    encoded = true.copy()
+    encoded[0, 4] = ScipyRotation.from_rotvec([0.0, 0.0, np.pi]).as_matrix() @ true[0, 4]
+    result = alignment.speed_clear_of_face_on(encoded, true, [0.0, 0.0, 1.0], clear_deg=10.0)
+    clear = np.degrees(np.abs(tilts)) > 10.0
+    assert result["fraction_of_pairs"] == pytest.approx(np.mean(clear[:-1] & clear[1:]))
+    assert result["speed_ratio"] == pytest.approx(1.0, abs=1e-9)
+    all_pairs = np.linalg.norm(alignment.body_increments(encoded), axis=-1).mean() / 0.1
+    assert all_pairs > 1.5  # the jump counts on all pairs
+    assert result["median_speed_ratio"] == pytest.approx(1.0, abs=1e-9)
