@@ -140,6 +140,9 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     assert sum(row["share_of_misses"] for row in by_view) == pytest.approx(
         1 if result["latent"]["alignment"]["fraction_within_0.2_rad"] < 1 else 0
     )
+    clear = result["latent"]["speed_clear_of_face_on"]
+    assert set(clear) == {"clear_deg", "fraction_of_pairs", "speed_ratio", "median_speed_ratio"}
+    assert 0 <= clear["fraction_of_pairs"] <= 1 and clear["median_speed_ratio"] > 0
     assert "pose residual" in stdout and "deg from face-on" in stdout
     # The validation split's latent report (what recipes are chosen on) has the same keys.
     assert set(result["latent_val"]) == set(result["latent"])
