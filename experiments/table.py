@@ -257,12 +257,26 @@ def targets_table(results: list[dict], split: str = "test") -> str:
     return "\n".join(header + lines)
 
 
+def _format(value, spec: str) -> str:
+    """``value`` formatted by ``spec``, or a dash where an older eval.json lacks it."""
+    return "–" if value is None else format(value, spec)
+
+
+def within_beyond(by_view: list[dict] | None, degrees: float) -> float | None:
+    """The fraction within 0.2 rad of the frames at least ``degrees`` from face-on (eval.json's bins), or None."""
+    rows = [row for row in by_view or [] if row["face_on_deg"][0] >= degrees and row["mean_rad"] is not None]
+    total = sum(row["fraction_of_frames"] for row in rows)
+    if not total:
+        return None
+    return sum(row["fraction_of_frames"] * row["fraction_within_0.2_rad"] for row in rows) / total
+
+
 def latent_table(results: list[dict], split: str = "test") -> str:
     """Learned vs true normalised moments and the latent speed of each run."""
     header = [
         "| Dataset | Method | Normalised moments (learned) | (true) | Max rel. error | Axis angles (deg) "
-        "| Latent rad/frame (true) | Frame-alignment residual (rad) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| Latent rad/frame (true) | Pose residual: mean, median (rad) | within 0.2 rad (beyond 20 deg of face-on) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     lines = []
     for r in results:
@@ -278,9 +292,12 @@ def latent_table(results: list[dict], split: str = "test") -> str:
                 numbers(inertia["learned_normalised_moments"]), numbers(inertia["true_normalised_moments"]),
                 f"{inertia['max_relative_error']:.0%}", ", ".join(f"{a:.0f}" for a in inertia["axis_angles_deg"]),
             )  # fmt: skip
+        pose = latent["alignment"]
         lines.append(
             f"| {dataset_name(r)} | {label(r)} | " + " | ".join(moments) + f" | {latent['encoded_rad_per_frame']:.3f} "
-            f"({latent['true_rad_per_frame']:.3f}) | {latent['alignment']['residual_rad']:.2f} |"
+            f"({latent['true_rad_per_frame']:.3f}) | {pose['residual_rad']:.3f}, "
+            f"{_format(pose.get('residual_median_rad'), '.3f')} | {_format(pose.get('fraction_within_0.2_rad'), '.1%')} "
+            f"({_format(within_beyond(pose.get('by_face_on_view'), 20.0), '.1%')}) |"
         )
     return "\n".join(header + lines)
 

@@ -186,6 +186,11 @@ def test_the_table_prints_the_run_with_reference_rows(evaluated_workdir):
     assert f"{test_row['mean']:.2f} ± {test_row['std']:.2f}" in table
     assert "repeat last conditioning frame (reference)" in table and "mean training image (reference)" in table
     assert "Ablation" in table and "Latent space" in table
+    pose = result["latent"]["alignment"]
+    assert (
+        f"| {pose['residual_rad']:.3f}, {pose['residual_median_rad']:.3f} | {pose['fraction_within_0.2_rad']:.1%} ("
+        in table
+    )
     repeat_gap = np.mean(
         np.asarray(result["pixel_mse"]["test"]["repeat_last_frame"]["per_trajectory"])
         - np.asarray(test_row["per_trajectory"])
@@ -385,3 +390,16 @@ def test_evaluating_or_resuming_such_a_run_exits_with_the_message_and_no_traceba
     assert "recipe.relative_latent_terms=True is an option that was removed" in result.stderr
     assert "Traceback" not in result.stderr
     assert sorted(path.name for path in workdir.iterdir()) == ["config.json"]  # nothing was started
+
+
+def test_within_beyond_weights_the_bins_past_the_angle_by_their_frames():
+    from experiments import table
+
+    def row(low, high, fraction, within):
+        return {"face_on_deg": [low, high], "fraction_of_frames": fraction, "mean_rad": 0.1,
+                "fraction_within_0.2_rad": within}  # fmt: skip
+
+    bins = [row(0, 10, 0.1, 0.0), row(10, 20, 0.2, 0.5), row(20, 30, 0.3, 0.9), row(30, 55, 0.4, 1.0)]
+    assert table.within_beyond(bins, 20.0) == pytest.approx((0.3 * 0.9 + 0.4 * 1.0) / 0.7)
+    assert table.within_beyond(bins, 0.0) == pytest.approx(0.1 * 0.0 + 0.2 * 0.5 + 0.3 * 0.9 + 0.4)
+    assert table.within_beyond(None, 20.0) is None  # an eval.json from before the bins
