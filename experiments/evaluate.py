@@ -5,7 +5,8 @@
 Scores the train and test splits with the paper's 30-step rollout protocol (the frames
 are in so3jax/evaluate.py's docstring), writes ``DIR/eval.json`` and ``DIR/figures/``
 (image strips, a rollout GIF, the latent on S2 x S2, per-step error curves, loss curves,
-and for the model the inertia, momentum and energy plots) and prints a summary.
+the pose residual by the camera's angle from face-on, and for the model the inertia,
+momentum and energy plots) and prints a summary.
 ``python -m experiments.table --workdirs DIR...`` turns eval.json files into the tables.
 """
 

@@ -223,6 +223,37 @@ def save_inertia_comparison(path, learned_moments, true_moments, *, axis_angles_
     return _save_figure(figure, path)
 
 
+def save_residual_by_view(path, rows: Sequence[Mapping]) -> Path:
+    """The pose residual by how face-on the camera sees the box (`so3jax.alignment.residual_by_view`).
+
+    Args:
+      path: the file to write (a ``.png``).
+      rows: the bins of `so3jax.alignment.residual_by_view`, in order.
+
+    Returns:
+      The path written.
+    """
+    labels = [f"{row['face_on_deg'][0]:g}-{row['face_on_deg'][1]:g}" for row in rows]
+    number = lambda value: np.nan if value is None else float(value)  # noqa: E731
+    panels = (
+        ("share of test frames (%)", [100 * row["fraction_of_frames"] for row in rows], "%.1f"),
+        ("mean residual (rad)", [number(row["mean_rad"]) for row in rows], "%.2f"),
+        ("within 0.2 rad (%)", [100 * number(row["fraction_within_0.2_rad"]) for row in rows], "%.0f"),
+        ("share of the misses, > 0.2 rad (%)", [100 * row["share_of_misses"] for row in rows], "%.0f"),
+    )
+    figure = Figure(figsize=(12, 3.4), layout="constrained")
+    axes = figure.subplots(1, len(panels))
+    positions = np.arange(len(rows))
+    for ax, (title, values, fmt) in zip(axes, panels, strict=True):
+        bars = ax.bar(positions, np.nan_to_num(values), width=0.6, color=PREDICTED_COLOR)
+        ax.bar_label(bars, labels=[("" if np.isnan(v) else fmt % v) for v in values], padding=2, fontsize=8)
+        top = np.nanmax(np.concatenate([np.asarray(values, float), [0.0]]))
+        ax.set(xticks=positions, xticklabels=labels, xlabel="degrees from face-on", title=title)
+        ax.set(ylim=(0, 1.2 * top if top > 0 else 1.0))
+    figure.suptitle("encoder's pose against the aligned truth, by the camera's angle from the nearest face-on view")
+    return _save_figure(figure, path)
+
+
 def _plot_three(ax, x: np.ndarray, truth: np.ndarray, encoded: np.ndarray, predicted: np.ndarray) -> None:
     # Truth first so that the model's curves are drawn over it.
     for name, values in (("truth", truth), ("encoded", encoded), ("predicted", predicted)):

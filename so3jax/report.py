@@ -315,6 +315,10 @@ def _figures(
     }  # fmt: skip
     if any(name in record for record in records for name in train_step.LOSS_TERMS):
         written["loss_curves"] = figures.save_loss_curves(out / "loss_curves.png", records)
+    if latent["alignment"].get("by_face_on_view"):
+        written["residual_by_view"] = figures.save_residual_by_view(
+            out / "residual_by_view.png", latent["alignment"]["by_face_on_view"]
+        )
     if "inertia" in latent:
         written["inertia"] = figures.save_inertia_comparison(
             out / "inertia.png", latent["inertia"]["learned_normalised_moments"],

@@ -163,6 +163,7 @@ def test_every_figure_is_a_valid_non_empty_image(evaluated_workdir):
         "momentum",
         "energy",
         "principal_axes",
+        "residual_by_view",
     }
     assert set(written) == expected
     for name, relative in written.items():

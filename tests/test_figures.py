@@ -69,6 +69,12 @@ def _png_calls(rng):
         "predicted_norm",
     )
     horizon = {"model": (np.linspace(1, 3, T), np.full(T, 0.3)), "repeat last frame": (np.full(T, 4.0), np.ones(T))}
+    by_view = [  # an empty bin (no frames there) has no statistics
+        {"face_on_deg": [0.0, 10.0], "fraction_of_frames": 0.0, "mean_rad": None, "median_rad": None,
+         "fraction_within_0.2_rad": None, "share_of_misses": 0.0},
+        {"face_on_deg": [10.0, 55.0], "fraction_of_frames": 1.0, "mean_rad": 0.3, "median_rad": 0.2,
+         "fraction_within_0.2_rad": 0.6, "share_of_misses": 1.0},
+    ]  # fmt: skip
     return {
         "strip.png": (figures.save_image_strip, tuple(images), {"frame_indices": range(10, 10 + T), "title": "strip"}),
         "s2s2.png": (figures.save_s2s2_trajectories, tuple(rotations[:2]), {"true_rotations": rotations[2]}),
@@ -78,6 +84,7 @@ def _png_calls(rng):
         "loss.png": (figures.save_loss_curves, (records,), {}),
         "horizon.png": (figures.save_horizon_curves, (horizon,), {"scored_frames": range(2, 2 + T)}),
         "grid.png": (figures.save_image_grid, (images[0, 0],), {"columns": 2, "labels": [str(t) for t in range(T)]}),
+        "by_view.png": (figures.save_residual_by_view, (by_view,), {}),
         "axes.png": (
             figures.save_principal_axes,
             (images[0, 0], rng.uniform(0, SIZE, size=(T, 3, 2)), rng.uniform(0, SIZE, size=(T, 3, 2))),
@@ -97,6 +104,7 @@ def _png_calls(rng):
         "loss.png",
         "horizon.png",
         "grid.png",
+        "by_view.png",
         "axes.png",
     ],
 )
