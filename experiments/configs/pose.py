@@ -27,6 +27,9 @@ def get_config(preset: str = "uniform_prism"):
     # a frame diverges there (so3jax.dynamics.rollout), four do not.
     config.model.rk4_substeps = 4
     config.pose_init.enabled = True
+    # Chosen on validation (uniform prism and nu cube: residual, 30-step MSE and floor all
+    # lower than at 6000; BUILD_NOTES.md, "A longer amortisation of the encoder").
+    config.pose_init.amortise_steps = 12000
     config.optimizer.learning_rate_networks = 3e-4
     config.optimizer.learning_rate_dynamics = 3e-4
     config.optimizer.lr_warmup_steps = 100
