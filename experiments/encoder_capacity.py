@@ -72,8 +72,7 @@ def main(argv):
         name: (jnp.asarray(np.asarray(dataset.images[index[:40]]), jnp.float32) / 255.0, dataset.rotations[index[:40]])
         for name, index in (("val", split["val"]), ("train", train))
     }
-    camera = dataset.metadata.get("camera") or {}
-    view_axis = np.subtract(camera["position"], camera["looks_at"]) if "position" in camera else None
+    view_axis = alignment.view_axis(dataset.metadata)
     on_cpu = jax.default_backend() == "cpu"
     spec = model.ModelSpec(
         image_size=size, frame_dt=1.0, conv_impl="matmul_vjp" if on_cpu else "xla",

@@ -135,6 +135,23 @@ def compare_inertia(learned: np.ndarray, true: np.ndarray, body: np.ndarray | No
 FACE_ON_BINS_DEG = (0.0, 10.0, 20.0, 30.0, 55.0)
 
 
+def view_axis(metadata) -> np.ndarray | None:
+    """The camera's viewing axis in the world frame, from a dataset's ``metadata.json``.
+
+    Args:
+      metadata: the dataset's metadata (its ``camera.position`` and ``camera.looks_at``).
+
+    Returns:
+      ``(3,)`` the unit vector from ``looks_at`` to ``position``, or None for a dataset
+      whose metadata records no camera.
+    """
+    camera = metadata.get("camera") or {}
+    if "position" not in camera or "looks_at" not in camera:
+        return None
+    axis = np.subtract(camera["position"], camera["looks_at"]).astype(np.float64)
+    return axis / np.linalg.norm(axis)
+
+
 def face_on_angles_deg(true_rotations: np.ndarray, view_axis: np.ndarray) -> np.ndarray:
     """Each frame's angle between the viewing axis and the body's nearest face normal, degrees.
 

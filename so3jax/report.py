@@ -209,9 +209,8 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
         "true_rad_per_frame": float(true_speed),
         "speed_ratio": float(encoded_speed / true_speed),
     }
-    camera = dataset.metadata.get("camera") or {}
-    if "position" in camera and "looks_at" in camera:
-        view_axis = np.subtract(camera["position"], camera["looks_at"])
+    view_axis = alignment.view_axis(dataset.metadata)
+    if view_axis is not None:
         report["alignment"]["by_face_on_view"] = alignment.residual_by_view(
             frame_alignment.angles_rad, true_rotations, view_axis
         )

@@ -124,3 +124,11 @@ def test_speed_clear_of_face_on_leaves_out_the_pairs_that_touch_a_face_on_frame(
     all_pairs = np.linalg.norm(alignment.body_increments(encoded), axis=-1).mean() / 0.1
     assert all_pairs > 1.5  # the jump counts on all pairs
     assert result["median_speed_ratio"] == pytest.approx(1.0, abs=1e-9)
+
+
+def test_view_axis_points_from_the_target_to_the_camera():
+    metadata = {"camera": {"position": [0.0, 0.0, 3.6], "looks_at": [0.0, 0.0, 0.0]}}
+    np.testing.assert_allclose(alignment.view_axis(metadata), [0.0, 0.0, 1.0])
+    metadata = {"camera": {"position": [1.0, 2.0, 2.0], "looks_at": [1.0, 0.0, 2.0]}}
+    np.testing.assert_allclose(alignment.view_axis(metadata), [0.0, 1.0, 0.0])
+    assert alignment.view_axis({}) is None and alignment.view_axis({"camera": {"position": [0, 0, 1]}}) is None
