@@ -10,7 +10,10 @@ training trajectories against the dataset's true rotations, with its quantiles, 
 validation frames' share within 0.2 rad by how face-on the camera sees the box
 (`so3jax.alignment.residual_by_view`). Equal
 train and validation figures mean the encoder underfits rather than overfits; a long tail
-of large angles is frames whose pose one image cannot tell. It reads the true rotations,
+of large angles is frames whose pose one image cannot tell. ``--context=5 --offset=4``
+trains the model's context encoder instead (each frame with the four before it,
+`so3jax.model.ModelSpec.encoder_context`; here a trajectory's first frames repeat its
+frame 0 in place of the frames they lack). It reads the true rotations,
 so it is a measurement of the encoder and its loss, never a way to train the model.
 """
 
@@ -36,6 +39,10 @@ _LOSS = flags.DEFINE_enum(
     "loss", "chordal", ["squared", "angle", "chordal"], "squared Frobenius, geodesic angle, or chordal distance"
 )
 _EVERY = flags.DEFINE_integer("report_every", 1000, "steps between reports")
+_CONTEXT = flags.DEFINE_integer("context", 1, "frames the encoder sees for one rotation, stacked on the channels")
+_OFFSET = flags.DEFINE_integer(
+    "offset", 0, "place of the encoded frame in its stack: context - 1 is the model's (the frames before it only)"
+)
 QUANTILES = (0.1, 0.5, 0.8, 0.9, 0.95, 0.99)
 
 
@@ -66,17 +73,32 @@ def main(argv):
         labels, count = stored["rotations"], int(stored["count"])
     train = split["train"][:count]
     size = dataset.images.shape[2]
-    frames = jnp.asarray(np.asarray(dataset.images[train]).reshape(-1, size, size, 3))
+    context, offset, num_frames = _CONTEXT.value, _OFFSET.value, dataset.images.shape[1]
+    if not 0 <= offset < context:
+        raise app.UsageError(f"--offset={offset} must be in 0 .. --context - 1 = {context - 1}")
+
+    def stack(trajectories):
+        # (n, T, H, W, 3) -> (n, T, H, W, 3 context): frame t with frames t - offset ..
+        # t - offset + context - 1 on the channels, oldest first (so3jax.model.context_stacks),
+        # indices clamped to the trajectory, so every frame has a stack.
+        index = np.clip(np.arange(num_frames)[:, None] - offset + np.arange(context), 0, num_frames - 1)
+        stacked = np.moveaxis(trajectories[:, index], 2, -2)  # (n, T, H, W, context, 3)
+        return stacked.reshape(*trajectories.shape[:2], size, size, 3 * context)
+
+    frames = jnp.asarray(stack(np.asarray(dataset.images[train])).reshape(-1, size, size, 3 * context))
     targets = jnp.asarray(labels.reshape(-1, 3, 3), jnp.float32)
     probes = {
-        name: (jnp.asarray(np.asarray(dataset.images[index[:40]]), jnp.float32) / 255.0, dataset.rotations[index[:40]])
+        name: (
+            jnp.asarray(stack(np.asarray(dataset.images[index[:40]])), jnp.float32) / 255.0,
+            dataset.rotations[index[:40]],
+        )
         for name, index in (("val", split["val"]), ("train", train))
     }
     view_axis = alignment.view_axis(dataset.metadata)
     on_cpu = jax.default_backend() == "cpu"
     spec = model.ModelSpec(
         image_size=size, frame_dt=1.0, conv_impl="matmul_vjp" if on_cpu else "xla",
-        pool_impl="mask_vjp" if on_cpu else "xla",
+        pool_impl="mask_vjp" if on_cpu else "xla", encoder_context=context,
     )  # fmt: skip
     variables = model.init_variables(spec, key=jax.random.PRNGKey(0))
     params, stats = variables["params"]["encoder"], variables["batch_stats"]["encoder"]

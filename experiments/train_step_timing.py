@@ -187,7 +187,8 @@ class CompiledAmortiseStep(_TimedSteps):
         self.spec = train.model_spec_from_config(config, stand_in_dataset(int(frames.shape[1]), dt))
         self.pose_spec = train.pose_init_spec_from_config(config)
         variables = jax.jit(lambda key: model.init_variables(self.spec, key=key))(jax.random.key(0))
-        self.amortise = pose_init.make_amortise_step(self.pose_spec, self.spec, variables, frames, targets)
+        # One trajectory of the n frames (a context encoder stacks each with those before it).
+        self.amortise = pose_init.make_amortise_step(self.pose_spec, self.spec, variables, frames[None], targets[None])
         self.params, self.batch_stats, self.opt_state = self.amortise.start(variables)
         start = time.perf_counter()
         self.compiled = self.amortise.step.lower(

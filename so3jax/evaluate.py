@@ -7,7 +7,9 @@ A method conditions on the frames just before them and on nothing else:
 
 - the Lie-Poisson model on 2 frames, ``first - 2`` and ``first - 1``: ``q_0`` and
   ``pi_0 = J log(R_{first-2}^T R_{first-1}) / dt`` at frame ``first - 2``, rolled out
-  ``horizon + 1`` frames; the states of frames ``first ..`` are decoded;
+  ``horizon + 1`` frames; the states of frames ``first ..`` are decoded; an encoder
+  with a context of ``k`` frames (`so3jax.model.ModelSpec.encoder_context`) also reads
+  the ``k - 1`` frames before each (`conditioning_frames`);
 - the LSTM on 9 frames, ``first - 9 .. first - 1``, then recursively on its own output;
 - the Neural ODE on 1 frame, ``first - 1``, integrated ``horizon`` frames;
 - reference rows: "repeat last frame" answers frame ``first - 1`` at every scored step,
@@ -39,6 +41,11 @@ from so3jax import baselines, dynamics, inertia, model, so3
 # The paper's conditioning frames per method (appendix "Baselines"; the model needs 2).
 CONDITIONING_FRAMES = {"lie_poisson": 2, "lstm": 9, "neural_ode": 1}
 MSE_SCALE = 1e3  # the paper's tables multiply pixel MSE by 1e3
+
+
+def conditioning_frames(spec: model.ModelSpec) -> int:
+    """Frames before the first scored one that a model reads: its method's and its encoder's context."""
+    return CONDITIONING_FRAMES[spec.dynamics] + spec.context_frames
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,7 +87,8 @@ class TrajectoryRollout(NamedTuple):
     Attributes:
       predictions: ``(H, h, w, 3)`` predicted frames ``F .. F+H-1``.
       reconstructions: ``(H, h, w, 3)`` ``D(E(I_t))`` of the same frames.
-      encoded_rotations: ``(F+H, 3, 3)`` encodings of frames ``0 .. F+H-1``.
+      encoded_rotations: ``(F+H-c, 3, 3)`` encodings of frames ``c .. F+H-1``, ``c =
+        spec.context_frames`` (0 for the paper's one-frame encoder).
       predicted_rotations: ``(H, 3, 3)`` predicted rotations of frames ``F ..``.
       predicted_momenta: ``(H+2, 3)`` Lie-Poisson rollout momenta of frames
         ``F-2 .. F+H-1`` (model units); zeros for the baselines.
@@ -108,11 +116,15 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
     first, horizon = protocol.first_scored_frame, protocol.horizon
     frames = frames[: protocol.num_frames]
     params = variables["params"]
-    encoded, masks, _ = model.encode_for_decoding(spec, variables, frames)
+    # Encodings of frames c .. F+H-1 (c = spec.context_frames): frame t is encoded[t - c].
+    encoded, masks, _ = model.encode_sequence_for_decoding(spec, variables, frames)
+    frame_of = lambda t: t - spec.context_frames  # noqa: E731
     momenta = jnp.zeros((horizon + 2, 3), frames.dtype)
     if spec.dynamics == "lie_poisson":
         inertia_tensor = inertia.spd_from_params(params["inertia"])
-        start = model.initial_state(encoded[first - 2], encoded[first - 1], inertia_tensor, spec.frame_dt)
+        start = model.initial_state(
+            encoded[frame_of(first - 2)], encoded[frame_of(first - 1)], inertia_tensor, spec.frame_dt
+        )
         states = dynamics.rollout(
             start.q,
             start.pi,
@@ -124,16 +136,18 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
         )
         predicted, momenta = so3.quaternion_to_rotation(states.q[2:]), states.pi
     elif spec.dynamics == "lstm":
-        conditioning = baselines.latent_from_rotation(encoded[first - CONDITIONING_FRAMES["lstm"] : first])
+        conditioning = baselines.latent_from_rotation(
+            encoded[frame_of(first - CONDITIONING_FRAMES["lstm"]) : frame_of(first)]
+        )
         predicted = baselines.rotation_from_latent(baselines.lstm_rollout(params["lstm"], conditioning, horizon))
     else:
         latents = baselines.neural_ode_rollout(
-            params["neural_ode"], baselines.latent_from_rotation(encoded[first - 1]), horizon
+            params["neural_ode"], baselines.latent_from_rotation(encoded[frame_of(first - 1)]), horizon
         )
         predicted = baselines.rotation_from_latent(latents[1:])
     # Predicted and reconstructed scored frames in one decoder call; under the leaky
     # decoder both unpool with the ground-truth frame's indices (the paper's leak).
-    to_decode = jnp.concatenate([predicted, encoded[first:]], axis=0)
+    to_decode = jnp.concatenate([predicted, encoded[frame_of(first) :]], axis=0)
     pool_masks = None if masks is None else jax.tree.map(lambda m: jnp.concatenate([m[first:]] * 2), masks)
     decoded, _ = model.decode(spec, variables, to_decode, train=False, pool_masks=pool_masks)
     return TrajectoryRollout(
@@ -157,7 +171,7 @@ class SplitEvaluation(NamedTuple):
       per_step_mse: row name -> ``(N, H)`` pixel MSE of each scored frame; rows
         ``"prediction"`` (the method), ``"repeat_last_frame"``, ``"mean_training_image"``
         and ``"autoencoder"``.
-      encoded_rotations: ``(N, F+H, 3, 3)``.
+      encoded_rotations: ``(N, F+H-c, 3, 3)``, frames ``c .. F+H-1`` (`TrajectoryRollout`).
       predicted_rotations: ``(N, H, 3, 3)``.
       predicted_momenta: ``(N, H+2, 3)``.
     """
@@ -194,7 +208,7 @@ def evaluate_split(
     Returns:
       The `SplitEvaluation`.
     """
-    protocol.check(images.shape[1], CONDITIONING_FRAMES[spec.dynamics])
+    protocol.check(images.shape[1], conditioning_frames(spec))
     first, count = protocol.first_scored_frame, protocol.num_frames
     mean_image = jnp.asarray(mean_image, jnp.float32)
 
@@ -247,10 +261,13 @@ def summarise(per_step_mse: np.ndarray) -> dict:
 
 
 def _trajectory_reconstruction_mse(spec: model.ModelSpec, variables, frames: jax.Array) -> jax.Array:
-    """Per-frame MSE of ``D(E(I_t))`` for one trajectory ``(T, H, W, 3)`` in [0, 1]."""
-    rotations, masks, _ = model.encode_for_decoding(spec, variables, frames)
+    """Per-frame MSE of ``D(E(I_t))`` for one trajectory ``(T, H, W, 3)`` in [0, 1].
+
+    Frames ``spec.context_frames ..``: the ones before have no encoder context.
+    """
+    rotations, masks, _ = model.encode_sequence_for_decoding(spec, variables, frames)
     decoded, _ = model.decode(spec, variables, rotations, train=False, pool_masks=masks)
-    return frame_mse(decoded, frames)
+    return frame_mse(decoded, frames[spec.context_frames :])
 
 
 def reconstruction_report(
@@ -280,7 +297,7 @@ def reconstruction_report(
         "reconstruction_mse": float(per_trajectory.mean()),
         "reconstruction_mse_std": float(per_trajectory.std()),
         "mean_image_mse": float(baseline.mean()),
-        "num_frames": int(images.shape[0] * images.shape[1]),
+        "num_frames": int(images.shape[0] * (images.shape[1] - spec.context_frames)),
     }
 
 

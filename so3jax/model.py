@@ -2,7 +2,11 @@
 
 For a window of ``tau`` frames ``I_0 .. I_{tau-1}``:
 
-1. every frame is encoded, ``R_enc_t = gram_schmidt(E(I_t))``;
+1. every frame is encoded, ``R_enc_t = gram_schmidt(E(I_t))``; with an encoder context
+   of ``k > 1`` frames (``ModelSpec.encoder_context``) the encoder sees frame ``t`` and
+   the ``k - 1`` frames before it stacked on the channels, ``E(I_{t-k+1}, .., I_t)``, so
+   a window carries ``k - 1`` leading context frames that are encoded into no rotation
+   of their own (``windows`` are then ``(B, k - 1 + tau, H, W, 3)``);
 2. the initial state comes from the first two encodings: ``q_0 = quat(R_enc_0)``,
    ``Omega_0 = log(R_enc_0^T R_enc_1) / dt`` and ``pi_0 = J Omega_0``;
 3. ``(q, pi)`` is rolled out ``tau - 1`` frames with the learned ``J^-1``;
@@ -72,6 +76,10 @@ class ModelSpec:
       ray_decoder_width: hidden units a layer of the ray decoder.
       ray_decoder_depth: hidden layers of the ray decoder.
       ray_decoder_octaves: Fourier-feature octaves of the ray decoder's inputs (0: none).
+      encoder_context: frames the encoder sees for one rotation: frame ``t`` and the
+        ``encoder_context - 1`` frames before it, stacked on the channels (1: the paper's
+        one-frame encoder). One frame cannot tell apart the poses a face's symmetry maps
+        onto each other when the camera sees the box face-on; the frames before it can.
     """
 
     image_size: int = 28
@@ -88,8 +96,13 @@ class ModelSpec:
     ray_decoder_width: int = 64
     ray_decoder_depth: int = 3
     ray_decoder_octaves: int = 0
+    encoder_context: int = 1
 
     def __post_init__(self):
+        if not (isinstance(self.encoder_context, int) and self.encoder_context >= 1):
+            raise ValueError(f"encoder_context must be a positive integer, got {self.encoder_context!r}")
+        if self.unpool_with_ground_truth_indices and self.encoder_context != 1:
+            raise ValueError("unpool_with_ground_truth_indices needs encoder_context=1 (it unpools one frame's pools)")
         if self.dynamics not in DYNAMICS_PARAMS:
             raise ValueError(f"dynamics must be one of {sorted(DYNAMICS_PARAMS)}, got {self.dynamics!r}")
         if self.unpool_with_ground_truth_indices and self.decoder_kind != "mirror":
@@ -97,6 +110,11 @@ class ModelSpec:
                 "unpool_with_ground_truth_indices needs decoder_kind='mirror' (it unpools the encoder's pools), "
                 f"got {self.decoder_kind!r}"
             )
+
+    @property
+    def context_frames(self) -> int:
+        """Leading frames of a sequence that only give context: ``encoder_context - 1``."""
+        return self.encoder_context - 1
 
 
 class WindowPrediction(NamedTuple):
@@ -156,7 +174,7 @@ def init_variables(spec: ModelSpec, *, key: jax.Array) -> Variables:
     """
     encoder, decoder = networks(spec)
     encoder_key, decoder_key, dynamics_key = jax.random.split(key, 3)
-    image = jnp.zeros((2, spec.image_size, spec.image_size, 3), jnp.float32)
+    image = jnp.zeros((2, spec.image_size, spec.image_size, 3 * spec.encoder_context), jnp.float32)
     encoder_variables = encoder.init(encoder_key, image, train=False)
     decoder_variables = decoder.init(decoder_key, jnp.zeros((2, 6), jnp.float32), train=False)
     if spec.dynamics == "lie_poisson":
@@ -200,7 +218,8 @@ def encode(
     Args:
       spec: the model spec.
       variables: Flax variables from `init_variables`.
-      images: ``(n, H, W, 3)`` floats in [0, 1].
+      images: ``(n, H, W, 3 * spec.encoder_context)`` floats in [0, 1]: frames, or
+        `context_stacks` of them.
       train: batch statistics mode.
       return_pool_masks: also return the encoder's max-pool argmax masks (for the leaky
         decoder).
@@ -219,6 +238,43 @@ def encode(
     return ((rotations, masks), stats) if return_pool_masks else (rotations, stats)
 
 
+def context_stacks(frames: Float[Array, "... t h w c"], context: int) -> Float[Array, "... s h w kc"]:
+    """Each frame with the ``context - 1`` frames before it, stacked on the channels.
+
+    Args:
+      frames: ``(..., T, H, W, C)`` consecutive frames.
+      context: frames a stack holds (``ModelSpec.encoder_context``), at most ``T``.
+
+    Returns:
+      ``(..., T - context + 1, H, W, context * C)``: stack ``s`` is frames
+      ``s .. s + context - 1``, oldest first, so it belongs to frame ``s + context - 1``.
+    """
+    count = frames.shape[-4] - context + 1
+    if count < 1:
+        raise ValueError(f"{frames.shape[-4]} frames are fewer than an encoder context of {context}")
+    if context == 1:
+        return frames
+    return jnp.concatenate([frames[..., offset : offset + count, :, :, :] for offset in range(context)], axis=-1)
+
+
+def encode_sequence(spec: ModelSpec, variables: Variables, frames: Float[Array, "... t h w 3"], *, train: bool = False):
+    """The rotations of consecutive frames: every frame that has its encoder context.
+
+    Args:
+      spec: the model spec (its ``encoder_context``).
+      variables: Flax variables.
+      frames: ``(..., T, H, W, 3)`` consecutive frames in [0, 1].
+      train: batch statistics mode.
+
+    Returns:
+      ``((..., T - spec.context_frames, 3, 3) rotations of frames ``spec.context_frames ..
+      T - 1``, updated encoder batch_stats)``.
+    """
+    stacks = context_stacks(frames, spec.encoder_context)
+    rotations, stats = encode(spec, variables, stacks.reshape(-1, *stacks.shape[-3:]), train=train)
+    return rotations.reshape(*stacks.shape[:-3], 3, 3), stats
+
+
 def encode_for_decoding(spec: ModelSpec, variables: Variables, images, *, train: bool = False):
     """`encode`, plus the pool masks the decoder needs: only the leaky decoder's, else None.
 
@@ -230,6 +286,19 @@ def encode_for_decoding(spec: ModelSpec, variables: Variables, images, *, train:
         return rotations, masks, stats
     rotations, stats = encode(spec, variables, images, train=train)
     return rotations, None, stats
+
+
+def encode_sequence_for_decoding(spec: ModelSpec, variables: Variables, frames, *, train: bool = False):
+    """`encode_sequence` of ``(T, H, W, 3)`` frames, plus the leaky decoder's pool masks (else None).
+
+    Returns:
+      ``((T - spec.context_frames, 3, 3) rotations of frames ``spec.context_frames ..``,
+      masks or None, updated encoder batch_stats)``.
+    """
+    if spec.context_frames:
+        rotations, stats = encode_sequence(spec, variables, frames, train=train)
+        return rotations, None, stats
+    return encode_for_decoding(spec, variables, frames, train=train)
 
 
 def decode(
@@ -288,19 +357,25 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
     Args:
       spec: the model spec.
       variables: Flax variables.
-      windows: ``(B, tau, H, W, 3)`` float frames in [0, 1], ``tau >= 3``.
+      windows: ``(B, spec.context_frames + tau, H, W, 3)`` float frames in [0, 1],
+        ``tau >= 3``: the leading context frames, then the ``tau`` frames predicted.
       train: batch statistics mode.
 
     Returns:
-      ``(WindowPrediction, new batch_stats)``.
+      ``(WindowPrediction, new batch_stats)``; its frames are the last ``tau`` of the
+      windows (`predicted_frames`).
     """
-    batch, tau = windows.shape[:2]
+    batch, tau = windows.shape[0], windows.shape[1] - spec.context_frames
     if tau < 3:
-        raise ValueError(f"windows need at least 3 frames (2 to condition, 1 to predict), got {tau}")
+        raise ValueError(
+            f"windows need at least {spec.context_frames + 3} frames ({spec.context_frames} of encoder context, "
+            f"2 to condition, 1 to predict), got {windows.shape[1]}"
+        )
     params = variables["params"]
-    frames = windows.reshape(batch * tau, *windows.shape[2:])
+    frames = context_stacks(windows, spec.encoder_context).reshape(batch * tau, *windows.shape[2:4], -1)
     encoded, masks, encoder_stats = encode_for_decoding(spec, variables, frames, train=train)
     encoded = encoded.reshape(batch, tau, 3, 3)
+    windows = predicted_frames(spec, windows)
     fields = {}
     if spec.dynamics == "lie_poisson":
         inertia_tensor = inertia.spd_from_params(params["inertia"])
@@ -349,11 +424,25 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
     return prediction, {"encoder": encoder_stats, "decoder": decoder_stats}
 
 
+def predicted_frames(spec: ModelSpec, windows: Windows) -> Windows:
+    """The frames of windows that a forward pass encodes and predicts: all but the context.
+
+    Args:
+      spec: the model spec.
+      windows: ``(B, spec.context_frames + tau, H, W, 3)``.
+
+    Returns:
+      ``(B, tau, H, W, 3)``.
+    """
+    return windows[:, spec.context_frames :]
+
+
 def loss_terms(windows: Windows, prediction: WindowPrediction) -> dict[str, jax.Array]:
     """Every loss term of a forward pass, unweighted.
 
     Args:
-      windows: the ``(B, tau, H, W, 3)`` frames the prediction was made from.
+      windows: the ``(B, tau, H, W, 3)`` frames the prediction covers (`predicted_frames`
+        of the windows it was made from).
       prediction: the forward pass.
 
     Returns:

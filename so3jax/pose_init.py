@@ -97,7 +97,7 @@ def _body_from(arrays: dict, prefix: str = "body_") -> splats.SplatBody:
     return splats.SplatBody(*(jnp.asarray(arrays[prefix + name]) for name in splats.SplatBody._fields))
 
 
-def stage_settings(spec: PoseInitSpec, train_images: np.ndarray) -> dict[str, dict]:
+def stage_settings(spec: PoseInitSpec, train_images: np.ndarray, *, encoder_context: int = 1) -> dict[str, dict]:
     """``{stage: settings}``: what each stage's cached result depends on, JSON-ready.
 
     A stage depends on its own settings and on every earlier stage's, and on the training
@@ -107,6 +107,8 @@ def stage_settings(spec: PoseInitSpec, train_images: np.ndarray) -> dict[str, di
     Args:
       spec: sizes of the stages.
       train_images: ``(N, T, H, W, 3)`` the training split's frames.
+      encoder_context: the model's `so3jax.model.ModelSpec.encoder_context` (the
+        amortise stage trains that encoder).
     """
     first_frames = np.ascontiguousarray(np.asarray(train_images[:, 0]))
     data = {"data": hashlib.sha1(first_frames.tobytes()).hexdigest(), "train_shape": list(train_images.shape)}
@@ -121,6 +123,8 @@ def stage_settings(spec: PoseInitSpec, train_images: np.ndarray) -> dict[str, di
         **label, "amortise_steps": spec.amortise_steps, "amortise_batch": spec.amortise_batch,
         "amortise_learning_rate": spec.amortise_learning_rate, "roll_augmentation": spec.roll_augmentation,
     }  # fmt: skip
+    if encoder_context != 1:  # recorded only when not the one-frame encoder, so older caches still match
+        amortise["encoder_context"] = encoder_context
     settings = {"search": search, "refine": refine, "label": label, "amortise": amortise}
     return json.loads(json.dumps(settings))  # tuples as lists, as read back from report.json
 
@@ -164,7 +168,9 @@ class AmortiseBatch(NamedTuple):
     Attributes:
       images: ``(B, H, W, 3)`` float frames in [0, 1]: the decoder's targets.
       rotations: ``(B, 3, 3)`` their rotations: the decoder's inputs.
-      encoder_images: the encoder's inputs (``images``, rolled with ``roll_augmentation``).
+      encoder_images: the encoder's inputs: ``(B, H, W, 3 k)`` each frame with the
+        ``k - 1`` before it (`so3jax.model.context_stacks`; ``images`` itself for the
+        one-frame encoder), rolled with ``roll_augmentation``.
       encoder_rotations: the encoder's targets (``rotations``, rolled likewise).
     """
 
@@ -182,7 +188,7 @@ class AmortiseStep:
       optimizer: Adam on a cosine decay from ``spec.amortise_learning_rate`` to 1 % of it
         over ``spec.amortise_steps``.
       sample: ``key -> AmortiseBatch``: ``spec.amortise_batch`` frames drawn uniformly
-        with replacement (and their roll angles).
+        with replacement from those with an encoder context (and their roll angles).
       loss: ``(params, batch_stats, batch) -> (loss, (batch_stats, mean angle, MSE))``;
         ``params`` is ``{"encoder", "decoder"}``.
       step: jitted ``(params, batch_stats, opt_state, key) -> (params, batch_stats,
@@ -222,8 +228,9 @@ def make_amortise_step(
       model_spec: the model's spec.
       variables: model variables; their parameters other than the encoder's and the
         decoder's (``J``) enter the loss as they are.
-      frames: ``(n, H, W, 3)`` uint8 frames.
-      targets: ``(n, 3, 3)`` their rotations.
+      frames: ``(N, T, H, W, 3)`` uint8 trajectories; frame ``t`` is drawn for
+        ``t >= model_spec.context_frames`` (the ones before give context only).
+      targets: ``(N, T, 3, 3)`` their rotations.
 
     Returns:
       The `AmortiseStep`.
@@ -232,17 +239,31 @@ def make_amortise_step(
     optimizer = optax.adam(schedule)
     frames = jnp.asarray(frames)
     targets = jnp.asarray(targets, jnp.float32)
+    context = model_spec.context_frames
+    if frames.ndim != 5 or targets.shape != (*frames.shape[:2], 3, 3) or frames.shape[1] <= context:
+        raise ValueError(
+            f"amortise needs (N, T, H, W, 3) trajectories of more than {context} frames and (N, T, 3, 3) rotations, "
+            f"got {frames.shape} and {targets.shape}"
+        )
+    drawable = frames.shape[1] - context  # frames of a trajectory with their encoder context
     base_params = variables["params"]
 
     def sample(step_key: jax.Array) -> AmortiseBatch:
         index_key, angle_key = jax.random.split(step_key)
-        index = jax.random.randint(index_key, (spec.amortise_batch,), 0, frames.shape[0])
-        images, rotations = frames[index].astype(jnp.float32) / 255.0, targets[index]
+        index = jax.random.randint(index_key, (spec.amortise_batch,), 0, frames.shape[0] * drawable)
+        trajectory, step = index // drawable, index % drawable + context
+        images, rotations = frames[trajectory, step].astype(jnp.float32) / 255.0, targets[trajectory, step]
+        encoder_images = images
+        if context:
+            windows = jax.vmap(lambda i, t: jax.lax.dynamic_slice_in_dim(frames[i], t - context, context + 1))(
+                trajectory, step
+            )
+            encoder_images = model.context_stacks(windows.astype(jnp.float32) / 255.0, context + 1)[:, 0]
         if not spec.roll_augmentation:
-            return AmortiseBatch(images, rotations, images, rotations)
+            return AmortiseBatch(images, rotations, encoder_images, rotations)
         angles = jax.random.uniform(angle_key, (spec.amortise_batch,), minval=-jnp.pi, maxval=jnp.pi)
         return AmortiseBatch(
-            images, rotations, augment.roll_images(images, angles), augment.roll_rotations(rotations, angles)
+            images, rotations, augment.roll_images(encoder_images, angles), augment.roll_rotations(rotations, angles)
         )
 
     def loss(params, batch_stats, batch: AmortiseBatch):
@@ -295,8 +316,8 @@ def amortise(
       spec: sizes.
       model_spec: the model's spec.
       variables: initial model variables (`so3jax.model.init_variables`).
-      frames: ``(n, H, W, 3)`` uint8 frames.
-      targets: ``(n, 3, 3)`` their rotations.
+      frames: ``(N, T, H, W, 3)`` uint8 trajectories (`make_amortise_step`).
+      targets: ``(N, T, 3, 3)`` their rotations.
       key: PRNG key of the batches and the roll angles.
       show_progress: progress bar.
 
@@ -364,7 +385,7 @@ def run_pose_init(
     searched = min(spec.search_trajectories, num_train)
     report_path = cache_dir / "report.json"
     report = json.loads(report_path.read_text()) if report_path.is_file() else {}
-    settings = stage_settings(spec, train_images)
+    settings = stage_settings(spec, train_images, encoder_context=model_spec.encoder_context)
     recompute = False  # once a stage is computed, every later stage is too
 
     def finish(stage: str, seconds: float, **figures):
@@ -447,14 +468,20 @@ def run_pose_init(
         variables = flax.serialization.from_bytes(variables, amortised)
     else:
         tick = time.perf_counter()
-        frames_flat = np.asarray(train_images[:count]).reshape(-1, *train_images.shape[2:])
-        targets = labelled["rotations"].reshape(-1, 3, 3)
+        labelled_frames = np.asarray(train_images[:count])
         variables, figures = amortise(
-            spec, model_spec, variables, frames_flat, targets, key=amortise_key, show_progress=show_progress
+            spec,
+            model_spec,
+            variables,
+            labelled_frames,
+            labelled["rotations"],
+            key=amortise_key,
+            show_progress=show_progress,
         )
         # physical_inertia has unit trace: in frames, pi = J Omega stays O(0.1).
         variables["params"]["inertia"] = inertia.params_from_spd(jnp.asarray(fitted_inertia, jnp.float32))
         variables = jax.tree.map(np.asarray, variables)
         atomic.write_bytes(amortised_path, flax.serialization.to_bytes(variables))
-        finish("amortise", time.perf_counter() - tick, frames=int(len(frames_flat)), **figures)
+        drawn = labelled_frames.shape[0] * (labelled_frames.shape[1] - model_spec.context_frames)
+        finish("amortise", time.perf_counter() - tick, frames=int(drawn), **figures)
     return variables, report

@@ -190,8 +190,10 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
       ``(report, curves)``: the JSON-ready summary, and per-frame arrays of the split's
       first trajectory for the figures.
     """
-    first = protocol.first_scored_frame
-    true_rotations = np.asarray(dataset.rotations[test_index][:, : protocol.num_frames], np.float64)
+    first, context = protocol.first_scored_frame, spec.context_frames
+    # The encoder's frames: all read, less the leading context frames of a context encoder.
+    all_true_rotations = np.asarray(dataset.rotations[test_index][:, : protocol.num_frames], np.float64)
+    true_rotations = all_true_rotations[:, context:]
     encoded = result.encoded_rotations.astype(np.float64)
     frame_alignment = alignment.align_latent_frame(encoded, true_rotations)
     encoded_increments = alignment.body_increments(encoded)
@@ -216,7 +218,7 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
         )
         report["speed_clear_of_face_on"] = alignment.speed_clear_of_face_on(encoded, true_rotations, view_axis)
     curves = {
-        "aligned_true_rotations": frame_alignment.world @ true_rotations[0] @ frame_alignment.body.T,
+        "aligned_true_rotations": frame_alignment.world @ all_true_rotations[0] @ frame_alignment.body.T,
     }
     if spec.dynamics != "lie_poisson":
         return report, curves
@@ -234,7 +236,7 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
     true_momenta = np.asarray(dataset.angular_momentum[test_index][:, : protocol.num_frames], np.float64)
     # Two-frame rates are midpoint rates: compare with the mean of the end-point momenta.
     encoded_momenta = encoded_increments / dt @ body @ aligned_inertia.T
-    midpoint_truth = 0.5 * (true_momenta[:, :-1] + true_momenta[:, 1:])
+    midpoint_truth = 0.5 * (true_momenta[:, context:-1] + true_momenta[:, context + 1 :])
     predicted_momenta = scale * (spec.frame_dt / dt) * result.predicted_momenta.astype(np.float64) @ body
     predicted_truth = true_momenta[:, first - 2 :]
 
@@ -262,7 +264,7 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
     # Per-frame curves of the first test trajectory on frames 0 .. F+H-1 (NaN where undefined).
     frames = protocol.num_frames
     encoded_at_frames = np.full((frames, 3), np.nan)
-    encoded_at_frames[1:-1] = 0.5 * (encoded_momenta[0, :-1] + encoded_momenta[0, 1:])
+    encoded_at_frames[context + 1 : -1] = 0.5 * (encoded_momenta[0, :-1] + encoded_momenta[0, 1:])
     predicted_at_frames = np.full((frames, 3), np.nan)
     predicted_at_frames[first - 2 :] = predicted_momenta[0]
     curves.update(
@@ -286,6 +288,8 @@ def _figures(
     """Writes every figure; returns name -> path relative to the workdir."""
     out = workdir / FIGURES_DIR
     first, count = protocol.first_scored_frame, protocol.num_frames
+    # The scored frames' encodings (`so3jax.evaluate.TrajectoryRollout`: frame t is row t - c).
+    scored_encodings = result.encoded_rotations[:, first - spec.context_frames : count - spec.context_frames]
     shown = test_index[:STRIP_TRAJECTORIES]
     frames = np.asarray(dataset.images[shown][:, :count], np.float32) / 255.0
     rollouts = jax.jit(jax.vmap(lambda v, f: evaluate.rollout_trajectory(spec, v, f, protocol), in_axes=(None, 0)))(
@@ -300,7 +304,7 @@ def _figures(
         ),
         "rollout_gif": figures.save_rollout_gif(out / "rollout.gif", frames[0, first:count], predictions[0]),
         "latent_s2s2": figures.save_s2s2_trajectories(
-            out / "latent_s2s2.png", result.encoded_rotations[0, first:count], result.predicted_rotations[0],
+            out / "latent_s2s2.png", scored_encodings[0], result.predicted_rotations[0],
             true_rotations=curves["aligned_true_rotations"][first:count],
         ),
         "horizon_mse": figures.save_horizon_curves(
@@ -329,7 +333,7 @@ def _figures(
         )  # fmt: skip
         written["principal_axes"] = figures.save_principal_axes(
             out / "principal_axes.png", frames[0, first:count][columns], *_axis_overlays(
-                dataset, result.encoded_rotations[0, first:count][columns],
+                dataset, scored_encodings[0][columns],
                 curves["aligned_true_rotations"][first:count][columns], latent, frames.shape[2],
             ), frame_indices=[int(first + c) for c in columns],
             title="principal axes of J, learned (solid) and true (dashed), smallest moment red",
@@ -343,7 +347,7 @@ def _figures(
         with np.load(body_path) as stored:
             body = splats.SplatBody(*(jnp.asarray(stored[f"body_{name}"]) for name in splats.SplatBody._fields))
         camera = splats.Camera.from_metadata(dataset.metadata)
-        encoded = jnp.asarray(result.encoded_rotations[:STRIP_TRAJECTORIES, first:count][:, columns], jnp.float32)
+        encoded = jnp.asarray(scored_encodings[:STRIP_TRAJECTORIES][:, columns], jnp.float32)
         renders = splats.render_many(body, encoded.reshape(-1, 3, 3), camera, frames.shape[2])
         written["splat_body"] = figures.save_image_strip(
             out / "splat_body.png", frames[:, first:count][:, columns], np.asarray(renders).reshape(
@@ -409,6 +413,8 @@ def method_label(spec: model.ModelSpec, config) -> str:
         weights = {name: float(config.loss_weights[name]) for name in PAPER_LATENT_WEIGHTS}
         if weights != PAPER_LATENT_WEIGHTS:
             variants.append("latent weights " + "/".join(f"{weights[name]:g}" for name in PAPER_LATENT_WEIGHTS))
+    if spec.encoder_context > 1:
+        variants.append(f"{spec.encoder_context}-frame encoder")
     if config.recipe.get("seq_len_curriculum", ""):
         variants.append(f"window curriculum {config.recipe.seq_len_curriculum}")
     if variants:
@@ -461,7 +467,7 @@ def evaluate_workdir(
     )
     spec = train.model_spec_from_config(config, dataset)
     protocol = evaluate.Protocol(int(config.eval.first_scored_frame), int(config.eval.horizon))
-    protocol.check(dataset.images.shape[1], evaluate.CONDITIONING_FRAMES[spec.dynamics])
+    protocol.check(dataset.images.shape[1], evaluate.conditioning_frames(spec))
     variables, step = restore_variables(spec, config, workdir, checkpoint, notify=notify)
     mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
     rows, results, seconds = {}, {}, {}
@@ -493,7 +499,8 @@ def evaluate_workdir(
             "without_dynamics_loss": float(config.loss_weights.dyn) == 0.0,
             "leaky_decoder": spec.unpool_with_ground_truth_indices,
             "decoder_kind": spec.decoder_kind,
-            "conditioning_frames": evaluate.CONDITIONING_FRAMES[spec.dynamics],
+            "conditioning_frames": evaluate.conditioning_frames(spec),
+            "encoder_context": spec.encoder_context,
             "dynamics_parameter_count": baselines.parameter_count(dynamics_params),
             "loss_weights": {name: float(value) for name, value in config.loss_weights.items()},
         },

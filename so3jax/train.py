@@ -56,7 +56,11 @@ class NonFiniteLossError(FloatingPointError):
 
 @dataclasses.dataclass(frozen=True)
 class LoopSpec:
-    """Lengths and intervals of a training run (unpacked from ``config.training``)."""
+    """Lengths and intervals of a training run (unpacked from ``config.training``).
+
+    ``seq_len`` is the length of the windows cut: ``config.training.seq_len`` and the
+    encoder's leading context frames (`so3jax.model.ModelSpec.context_frames`).
+    """
 
     batch_size: int
     seq_len: int
@@ -147,6 +151,20 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             f"J1 + J2 >= J3 of every real body ({low:g} + {middle:g} < {high:g}); choose moments with each at most "
             "the sum of the other two, e.g. (1.0, 1.0, 1.0)"
         )
+    context = config.model.get("encoder_context", 1)
+    if not (isinstance(context, int) and context >= 1):
+        raise ValueError(f"config.model.encoder_context must be a positive integer (frames), got {context!r}")
+    if context != 1 and config.model.unpool_with_ground_truth_indices:
+        raise ValueError(
+            "config.model.unpool_with_ground_truth_indices needs config.model.encoder_context=1, got "
+            f"{context} (the leak unpools one frame's pools)"
+        )
+    if config.get("eval") is not None and context + 1 > config.eval.first_scored_frame:
+        raise ValueError(
+            f"config.model.encoder_context={context} needs {context + 1} frames before the first scored one, but "
+            f"config.eval.first_scored_frame is {config.eval.first_scored_frame}; use an encoder_context of at most "
+            f"{config.eval.first_scored_frame - 1}"
+        )
     if config.model.unpool_with_ground_truth_indices and config.model.decoder_kind != "mirror":
         raise ValueError(
             "config.model.unpool_with_ground_truth_indices needs config.model.decoder_kind='mirror', "
@@ -205,6 +223,7 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         ray_decoder_width=int(config.model.ray_decoder_width),
         ray_decoder_depth=int(config.model.ray_decoder_depth),
         ray_decoder_octaves=int(config.model.ray_decoder_octaves),
+        encoder_context=int(config.model.get("encoder_context", 1)),
     )
 
 
@@ -326,19 +345,24 @@ def train_and_evaluate(
     stages = windows.parse_curriculum(config.recipe.seq_len_curriculum, training.seq_len)
     if len(stages) > 1 and training.num_steps <= 0:
         raise ValueError("config.recipe.seq_len_curriculum needs config.training.num_steps > 0 (not epochs)")
+    # A window also carries the encoder's leading context frames (so3jax.model.predict_windows).
+    context = int(config.model.get("encoder_context", 1)) - 1
     for _, length in stages:
-        if length > num_frames:
+        if length + context > num_frames:
             field = "config.recipe.seq_len_curriculum" if len(stages) > 1 else "config.training.seq_len"
+            with_context = f" and {context} of encoder context" if context else ""
             raise ValueError(
-                f"{field}: a window of {length} frames is longer than the {num_frames} frames of each trajectory of "
-                f"{config.dataset.path}; use at most {num_frames}"
+                f"{field}: a window of {length} frames{with_context} is longer than the {num_frames} frames of each "
+                f"trajectory of {config.dataset.path}; use at most {num_frames - context}"
             )
+    stages = tuple((start, length + context) for start, length in stages)
     order = windows.CurriculumOrder(stages, len(splits["train"]), num_frames, training.batch_size, seed=config.seed)
     total_steps = (
         int(training.num_steps) if training.num_steps > 0 else math.ceil(training.num_epochs * order.steps_per_epoch())
     )
     loop = LoopSpec(
-        batch_size=training.batch_size, seq_len=training.seq_len, total_steps=total_steps, log_every=training.log_every,
+        batch_size=training.batch_size, seq_len=training.seq_len + context, total_steps=total_steps,
+        log_every=training.log_every,
         eval_every=training.eval_every, checkpoint_every=training.checkpoint_every,
         keep_checkpoints=training.keep_checkpoints, val_windows=training.val_windows, seed=config.seed,
     )  # fmt: skip
@@ -497,7 +521,7 @@ def _train(
                     true_normalised_moments=true_moments, true_rad_per_frame=true_speed,
                     steps_per_second=(done - last_logged) / elapsed,
                     images_per_second=(done - last_logged) * loop.batch_size * order.seq_len(step) / elapsed,
-                    seq_len=order.seq_len(step), steps_averaged=len(host),
+                    seq_len=order.seq_len(step) - spec.context_frames, steps_averaged=len(host),
                 )  # fmt: skip
                 if first_row_after is not None:
                     summary["resumed_from_step"], first_row_after = first_row_after, None

@@ -174,14 +174,15 @@ def make_train_step(spec: model.ModelSpec, optimizer: optax.GradientTransformati
       recipe: loss-weight schedule.
 
     Returns:
-      The pure step; ``batch`` is ``(B, tau, H, W, 3)`` float frames in [0, 1]. ``key`` is
+      The pure step; ``batch`` is ``(B, spec.context_frames + tau, H, W, 3)`` float frames
+      in [0, 1] (`so3jax.model.predict_windows`). ``key`` is
       accepted for stochastic recipes and is unused by the paper's deterministic model.
     """
 
     def loss_fn(params, batch_stats, windows, weights):
         variables = {"params": params, "batch_stats": batch_stats}
         prediction, new_stats = model.predict_windows(spec, variables, windows, train=True)
-        terms = model.loss_terms(windows, prediction)
+        terms = model.loss_terms(model.predicted_frames(spec, windows), prediction)
         return model.total_loss(terms, weights), (terms, new_stats, prediction)
 
     def train_step(state: TrainState, batch: jax.Array, key: jax.Array) -> tuple[TrainState, dict]:
@@ -227,7 +228,7 @@ def make_eval_step(spec: model.ModelSpec, recipe: Recipe):
     def eval_step(state: TrainState, batch: jax.Array) -> dict:
         variables = {"params": state.params, "batch_stats": state.batch_stats}
         prediction, _ = model.predict_windows(spec, variables, batch, train=False)
-        terms = model.loss_terms(batch, prediction)
+        terms = model.loss_terms(model.predicted_frames(spec, batch), prediction)
         return {"total": model.total_loss(terms, recipe.weights), **terms}
 
     return eval_step

@@ -282,7 +282,36 @@ def test_evaluating_a_directory_without_a_run_names_what_is_missing(tmp_path):
     assert result.returncode != 0 and "config.json not found" in result.stderr
 
 
-def test_latent_report_of_a_perfect_latent_in_another_frame_and_scale_matches_the_truth(x64):
+def test_a_context_encoder_blind_to_its_context_rolls_out_as_the_one_frame_model():
+    from tests.test_model import _blind_to_context
+
+    one, spec = model.ModelSpec(), model.ModelSpec(encoder_context=4)
+    one_frame = model.init_variables(one, key=jax.random.key(0))
+    variables = _blind_to_context(spec, one_frame)
+    images = _images(num=2, frames=13)
+    got = evaluate.evaluate_split(
+        spec, variables, images, np.zeros((28, 28, 3)), PROTOCOL, chunk=2, show_progress=False
+    )
+    want = evaluate.evaluate_split(
+        one, one_frame, images, np.zeros((28, 28, 3)), PROTOCOL, chunk=2, show_progress=False
+    )
+    assert got.encoded_rotations.shape == (2, 13 - 3, 3, 3)  # frames 3 .. 12
+    np.testing.assert_allclose(got.encoded_rotations, want.encoded_rotations[:, 3:], atol=2e-5)
+    for name, errors in want.per_step_mse.items():
+        np.testing.assert_allclose(got.per_step_mse[name], errors, rtol=1e-4, atol=1e-7, err_msg=name)
+    np.testing.assert_allclose(got.predicted_momenta, want.predicted_momenta, rtol=1e-4, atol=1e-5)
+    recon = evaluate.reconstruction_report(spec, variables, images, np.zeros((28, 28, 3)))
+    assert recon["num_frames"] == 2 * (13 - 3)
+    # The one-frame floor over frames 3 .. 12 only.
+    expected = evaluate.reconstruction_report(one, one_frame, images[:, 3:], np.zeros((28, 28, 3)))
+    np.testing.assert_allclose(recon["reconstruction_mse"], expected["reconstruction_mse"], rtol=1e-4)
+    # The rollout from frames 7 and 8 may read frames 5 .. 8 and none from the first scored one on.
+    with pytest.raises(ValueError, match="at least the 10 conditioning frames"):
+        evaluate.evaluate_split(model.ModelSpec(encoder_context=9), None, images, None, PROTOCOL)
+
+
+@pytest.mark.parametrize("context", [1, 4])
+def test_latent_report_of_a_perfect_latent_in_another_frame_and_scale_matches_the_truth(x64, context):
     # A latent that is the truth seen through constant rotations C (world) and B (body),
     # with J learned as 3 B J B^T and time in frames: after alignment every figure must
     # agree with the simulation (the units, the frame changes and the scale are right).
@@ -312,12 +341,12 @@ def test_latent_report_of_a_perfect_latent_in_another_frame_and_scale_matches_th
     variables = {"params": {"inertia": inertia.params_from_spd(jnp.asarray(learned))}}
     result = evaluate.SplitEvaluation(
         per_step_mse={},
-        encoded_rotations=world @ rotations @ body.T,
+        encoded_rotations=(world @ rotations @ body.T)[:, context - 1 :],  # a context encoder's frames c ..
         predicted_rotations=None,
         predicted_momenta=3.0 * dt * momenta[:, 7:] @ body.T,  # J_l Omega per frame = 3 dt B pi
     )
     latent, curves = report.latent_report(
-        model.ModelSpec(frame_dt=1.0), variables, dataset, np.arange(4), result, protocol
+        model.ModelSpec(frame_dt=1.0, encoder_context=context), variables, dataset, np.arange(4), result, protocol
     )
     assert latent["alignment"]["residual_rad"] < 1e-6
     np.testing.assert_allclose(latent["alignment"]["body_rotation"], body, atol=1e-6)
@@ -329,6 +358,10 @@ def test_latent_report_of_a_perfect_latent_in_another_frame_and_scale_matches_th
     assert latent["momentum"]["encoded_energy_relative_std"] < 2e-3
     np.testing.assert_allclose(curves["predicted_momenta"][7:], momenta[0, 7:], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(curves["predicted_energy"][7:], curves["true_energy"][7:], rtol=1e-6)
+    # The truth in the latent's frames, on frames 0 .. F+H-1 whatever the context.
+    np.testing.assert_allclose(curves["aligned_true_rotations"], world @ rotations[0] @ body.T, atol=1e-6)
+    assert np.all(np.isnan(curves["encoded_momenta"][:context]))  # no encoded rate before frame c
+    np.testing.assert_allclose(curves["encoded_momenta"][context:-1], momenta[0, context:-1], atol=1e-2)  # |pi| = 50
 
 
 def test_a_run_s_label_names_each_departure_from_the_paper():

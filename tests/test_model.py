@@ -295,3 +295,60 @@ def test_baselines_use_the_latent_mse_and_the_model_its_three_latent_terms(dynam
     assert terms[dynamics]["latent_rotation"] == terms[dynamics]["latent_momentum"] == terms[dynamics]["energy"] == 0.0
     # Hand value of the baseline's latent term: MSE of the 6-vectors.
     assert float(losses.latent_vector_loss(jnp.ones((2, 6)), jnp.zeros((2, 6)))) == pytest.approx(1.0)
+
+
+def _blind_to_context(spec: model.ModelSpec, one_frame: model.Variables) -> model.Variables:
+    """The variables of ``spec``'s context encoder that ignore every frame but the newest.
+
+    Its first convolution's weights on the older frames' channels are 0 and on the newest
+    frame's are the one-frame encoder's; every other weight is the one-frame model's.
+    """
+    kernel = one_frame["params"]["encoder"]["block_0"]["Conv3x3_0"]["kernel"]
+    blind = jnp.concatenate([jnp.zeros((*kernel.shape[:2], 3 * spec.context_frames, kernel.shape[3])), kernel], 2)
+    params = jax.tree.map(lambda x: x, one_frame["params"])
+    params["encoder"]["block_0"]["Conv3x3_0"]["kernel"] = blind
+    return {"params": params, "batch_stats": one_frame["batch_stats"]}
+
+
+def test_context_stacks_hold_each_frame_after_the_ones_before_it():
+    frames = np.random.default_rng(0).uniform(size=(2, 6, 4, 4, 3)).astype(np.float32)
+    stacks = np.asarray(model.context_stacks(jnp.asarray(frames), 3))
+    assert stacks.shape == (2, 4, 4, 4, 9)
+    for s in range(4):  # stack s belongs to frame s + 2 and holds frames s, s + 1, s + 2, oldest first
+        np.testing.assert_array_equal(
+            stacks[:, s], np.concatenate([frames[:, s], frames[:, s + 1], frames[:, s + 2]], -1)
+        )
+    np.testing.assert_array_equal(np.asarray(model.context_stacks(jnp.asarray(frames), 1)), frames)
+    with pytest.raises(ValueError, match="6 frames are fewer than an encoder context of 7"):
+        model.context_stacks(jnp.asarray(frames), 7)
+
+
+def test_a_context_encoder_blind_to_its_context_is_the_one_frame_model():
+    one = model.ModelSpec()
+    spec = model.ModelSpec(encoder_context=3)
+    one_frame = model.init_variables(one, key=jax.random.key(0))
+    variables = _blind_to_context(spec, one_frame)
+    assert jax.tree.structure(variables) == jax.tree.structure(model.init_variables(spec, key=jax.random.key(1)))
+    windows = jax.random.uniform(jax.random.key(2), (2, 2 + 5, 28, 28, 3))
+    got, _ = model.predict_windows(spec, variables, windows, train=False)
+    want, _ = model.predict_windows(one, one_frame, windows[:, 2:], train=False)
+    for name in ("encoded_rotations", "reconstructions", "predicted_rotations", "predictions", "predicted_momenta"):
+        np.testing.assert_allclose(getattr(got, name), getattr(want, name), atol=2e-5, err_msg=name)
+    terms = model.loss_terms(model.predicted_frames(spec, windows), got)
+    for name, value in model.loss_terms(windows[:, 2:], want).items():
+        np.testing.assert_allclose(terms[name], value, rtol=1e-4, atol=1e-7, err_msg=name)
+
+
+def test_a_context_encoder_reads_the_frames_before_each_frame_and_none_after():
+    spec = model.ModelSpec(encoder_context=3)
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    frames = jax.random.uniform(jax.random.key(1), (8, 28, 28, 3))
+    before, _ = model.encode_sequence(spec, variables, frames)
+    assert before.shape == (6, 3, 3)  # frames 2 .. 7
+    after, _ = model.encode_sequence(spec, variables, frames.at[4].set(1.0 - frames[4]))
+    moved = np.abs(np.asarray(after) - np.asarray(before)).max(axis=(1, 2))
+    np.testing.assert_array_equal(moved[:2], 0.0)  # frames 2 and 3 come before frame 4
+    assert np.all(moved[2:5] > 1e-4)  # frames 4, 5 and 6 see it
+    assert moved[5] == 0.0  # frame 7's context is frames 5 .. 7
+    with pytest.raises(ValueError, match="needs encoder_context=1"):
+        model.ModelSpec(encoder_context=2, unpool_with_ground_truth_indices=True)

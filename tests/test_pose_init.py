@@ -127,6 +127,32 @@ def test_hold_encoder_leaves_the_amortised_encoder_and_trains_the_decoder(pose_f
     assert max(jax.tree.leaves(moved)) > 0
 
 
+def test_a_context_encoder_s_amortise_batch_stacks_each_frame_after_the_ones_before_it():
+    model_spec = model.ModelSpec(encoder_context=3)
+    variables = jax.jit(lambda key: model.init_variables(model_spec, key=key))(jax.random.key(0))
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (2, 5, 28, 28, 3), dtype=np.uint8)
+    targets = ScipyRotation.random(10, random_state=1).as_matrix().astype(np.float32).reshape(2, 5, 3, 3)
+    spec = pose_init.PoseInitSpec(amortise_steps=1, amortise_batch=64)
+    built = pose_init.make_amortise_step(spec, model_spec, variables, frames, targets)
+    batch = jax.device_get(built.sample(jax.random.key(3)))
+    assert batch.encoder_images.shape == (64, 28, 28, 9)
+    drawn = set()
+    for image, rotation, stack in zip(batch.images, batch.rotations, batch.encoder_images, strict=True):
+        distance = np.abs(frames / 255.0 - image).sum(axis=(2, 3, 4))
+        trajectory, step = np.unravel_index(np.argmin(distance), distance.shape)
+        drawn.add((int(trajectory), int(step)))
+        np.testing.assert_array_equal(rotation, targets[trajectory, step])
+        expected = np.concatenate(
+            [frames[trajectory, step - 2], frames[trajectory, step - 1], frames[trajectory, step]], -1
+        )
+        np.testing.assert_allclose(stack, expected / 255.0, atol=1e-7)
+    # Only frames with two before them are drawn; 64 draws from 6 frames reach them all.
+    assert drawn == {(i, t) for i in range(2) for t in range(2, 5)}
+    with pytest.raises(ValueError, match="trajectories of more than 2 frames"):
+        pose_init.make_amortise_step(spec, model_spec, variables, frames[:, :2], targets[:, :2])
+
+
 def test_the_amortise_step_is_the_chordal_regression_plus_the_decoder_mse_under_adam():
     model_spec = model.ModelSpec()
     variables = jax.jit(lambda key: model.init_variables(model_spec, key=key))(jax.random.key(0))
@@ -135,7 +161,7 @@ def test_the_amortise_step_is_the_chordal_regression_plus_the_decoder_mse_under_
     targets = ScipyRotation.random(6, random_state=1).as_matrix().astype(np.float32)
     spec = pose_init.PoseInitSpec(amortise_steps=1, amortise_batch=4, amortise_learning_rate=1e-3)
     key = jax.random.key(3)
-    built = pose_init.make_amortise_step(spec, model_spec, variables, frames, targets)
+    built = pose_init.make_amortise_step(spec, model_spec, variables, frames[None], targets[None])
     batch = jax.device_get(built.sample(jax.random.fold_in(key, 0)))  # the batch of amortise's step 0
     for image, rotation in zip(batch.images, batch.rotations, strict=True):  # each frame with its own rotation
         drawn = int(np.argmin(np.abs(frames / 255.0 - image).sum(axis=(1, 2, 3))))
@@ -161,7 +187,9 @@ def test_the_amortise_step_is_the_chordal_regression_plus_the_decoder_mse_under_
     np.testing.assert_allclose(mse, expected_mse, rtol=1e-5)
 
     # amortise's one step is Adam's first, at the peak rate: -lr g / (|g| + eps).
-    trained, figures = pose_init.amortise(spec, model_spec, variables, frames, targets, key=key, show_progress=False)
+    trained, figures = pose_init.amortise(
+        spec, model_spec, variables, frames[None], targets[None], key=key, show_progress=False
+    )
     np.testing.assert_allclose(figures["rotation_loss_rad"], theta.mean(), atol=1e-4)
 
     def reference_loss(networks):

@@ -108,6 +108,9 @@ def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_pat
         ("optimizer.learning_rate_networks", float("inf"), "must be positive and finite"),
         ("optimizer.learning_rate_dynamics", float("nan"), "must be positive and finite"),
         ("model.rk4_substeps", 0, "must be a positive integer"),
+        ("model.encoder_context", 0, "must be a positive integer"),
+        # Frames 7 and 8 condition the rollout scored from frame 9: 9 frames of context would reach frame 9.
+        ("model.encoder_context", 9, "=9 needs 10 frames before the first scored one"),
     ],
 )
 def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_path, field, value, message):
@@ -188,6 +191,8 @@ def test_an_existing_dataset_is_reused_only_when_it_matches_the_config(tiny_data
 def test_a_window_longer_than_the_trajectories_names_seq_len(tiny_dataset, tmp_path):
     with pytest.raises(ValueError, match=r"^config\.training\.seq_len: a window of 20 frames is longer than the 12"):
         train.train_and_evaluate(make_config(tiny_dataset, training__seq_len=20), tmp_path)
+    with pytest.raises(ValueError, match=r"a window of 10 frames and 3 of encoder context is longer than the 12"):
+        train.train_and_evaluate(make_config(tiny_dataset, training__seq_len=10, model__encoder_context=4), tmp_path)
     curriculum = dict(training__num_steps=8, recipe__seq_len_curriculum="0:3,4:13")
     with pytest.raises(ValueError, match=r"^config\.recipe\.seq_len_curriculum: a window of 13 frames"):
         train.train_and_evaluate(make_config(tiny_dataset, **curriculum), tmp_path)

@@ -76,6 +76,9 @@ def get_config() -> ml_collections.ConfigDict:
     # CPU, where it keeps activations in cache, and no chunking elsewhere; 0: none.
     config.model.conv_chunk_size = -1
     config.model.initial_inertia = (1.0, 1.0, 1.0)  # J at initialisation: isotropic
+    # Frames the encoder sees for one rotation: the frame and the ones before it, stacked
+    # on the channels (1: the paper's one-frame encoder; so3jax/model.py).
+    config.model.encoder_context = 1
     # "lie_poisson" (the model) or the paper's baselines "lstm" and "neural_ode"
     # (so3jax/baselines.py; configs lstm.py and neural_ode.py).
     config.model.dynamics = "lie_poisson"

@@ -8,9 +8,9 @@ nu_cube, or custom with ``--config.dataset.generation.body.*``); the dataset is 
 paper-size 1000 x 100-frame one of that preset. Before the paper's five losses, the run
 finds every training frame's pose from pixels (a splat body by hard EM over an SO(3) grid
 with a Viterbi path per trajectory, then rigid-body trajectories and one J fitted through
-the poses and refined against the pixels), regresses the paper's encoder onto the poses
-and trains the paper's decoder from them, and starts J from the fit; then it fine-tunes
-the whole model with the paper's losses. Time is measured in frames (so3jax.model), so
+the poses and refined against the pixels), regresses the paper's encoder (here seeing each
+frame with the four before it) onto the poses and trains the paper's decoder from them,
+and starts J from the fit; then it fine-tunes the whole model with the paper's losses. Time is measured in frames (so3jax.model), so
 J's scale, which images cannot fix, is set to unit trace. Figures and times on 2 CPU
 cores: README.md, "Results".
 """
@@ -26,6 +26,11 @@ def get_config(preset: str = "uniform_prism"):
     # An encoded pair off by the body's symmetry implies up to pi rad a frame; one RK4 step
     # a frame diverges there (so3jax.dynamics.rollout), four do not.
     config.model.rk4_substeps = 4
+    # The encoder sees each frame with the four before it (so3jax.model): a box seen
+    # face-on looks the same turned by its face's symmetry, the frames before it do not.
+    # Chosen on validation (uniform prism and nu cube: residual, speed, 30-step MSE and
+    # floor all lower than with one frame; BUILD_NOTES.md, "An encoder of five frames").
+    config.model.encoder_context = 5
     config.pose_init.enabled = True
     # Chosen on validation (uniform prism and nu cube: residual, 30-step MSE and floor all
     # lower than at 6000; BUILD_NOTES.md, "A longer amortisation of the encoder").
