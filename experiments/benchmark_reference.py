@@ -215,8 +215,15 @@ def pose_report(shape: tuple[int, int], steps: dict, seconds: dict) -> None:
 
 
 def _pose_steps(config, windows: np.ndarray, seed: int) -> dict:
-    """The pose-first fine-tuning step on ``windows`` and the amortise step on random frames, compiled."""
+    """The pose-first fine-tuning step on ``windows`` and the amortise step on random frames, compiled.
+
+    The fine-tuning windows get the encoder's leading context frames (random ones) in
+    front of ``windows``: the step reads them and predicts the same ``B x T`` frames.
+    """
     rng = np.random.default_rng(seed)
+    context = int(config.model.encoder_context) - 1
+    lead = rng.uniform(size=(windows.shape[0], context, *windows.shape[2:])).astype(windows.dtype)
+    windows = np.concatenate([lead, windows], axis=1)
     pool = rng.integers(0, 256, size=(AMORTISE_POOL, 28, 28, 3), dtype=np.uint8)
     targets = np.asarray(so3.quaternion_to_rotation(jnp.asarray(rng.normal(size=(AMORTISE_POOL, 4)), jnp.float32)))
     return {

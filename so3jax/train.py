@@ -161,7 +161,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         )
     if config.get("eval") is not None and context + 1 > config.eval.first_scored_frame:
         raise ValueError(
-            f"config.model.encoder_context={context} needs {context + 1} frames before the first scored one, but "
+            f"config.model.encoder_context ({context}) needs {context + 1} frames before the first scored one, but "
             f"config.eval.first_scored_frame is {config.eval.first_scored_frame}; use an encoder_context of at most "
             f"{config.eval.first_scored_frame - 1}"
         )

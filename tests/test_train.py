@@ -110,7 +110,7 @@ def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_pat
         ("model.rk4_substeps", 0, "must be a positive integer"),
         ("model.encoder_context", 0, "must be a positive integer"),
         # Frames 7 and 8 condition the rollout scored from frame 9: 9 frames of context would reach frame 9.
-        ("model.encoder_context", 9, "=9 needs 10 frames before the first scored one"),
+        ("model.encoder_context", 9, r"\(9\) needs 10 frames before the first scored one"),
     ],
 )
 def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_path, field, value, message):

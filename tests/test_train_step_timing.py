@@ -13,7 +13,9 @@ def _host(tree):
 
 def test_the_pose_config_step_holds_the_encoder_and_j_and_trains_the_decoder():
     config = pose.get_config()
-    windows = np.random.default_rng(0).uniform(size=(2, 3, 28, 28, 3)).astype(np.float32)
+    # Three frames predicted, after the encoder's leading context frames.
+    frames = 3 + config.model.encoder_context - 1
+    windows = np.random.default_rng(0).uniform(size=(2, frames, 28, 28, 3)).astype(np.float32)
     timed = CompiledTrainStep.from_config(config, jax.numpy.asarray(windows))
     assert timed.recipe.hold_encoder and timed.recipe.hold_dynamics
     assert (timed.spec.frame_dt, timed.spec.rk4_substeps) == (1.0, 4)  # time in frames, four RK4 substeps
