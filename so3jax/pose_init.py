@@ -252,13 +252,13 @@ def make_amortise_step(
         index_key, angle_key = jax.random.split(step_key)
         index = jax.random.randint(index_key, (spec.amortise_batch,), 0, frames.shape[0] * drawable)
         trajectory, step = index // drawable, index % drawable + context
-        images, rotations = frames[trajectory, step].astype(jnp.float32) / 255.0, targets[trajectory, step]
-        encoder_images = images
-        if context:
-            windows = jax.vmap(lambda i, t: jax.lax.dynamic_slice_in_dim(frames[i], t - context, context + 1))(
-                trajectory, step
-            )
-            encoder_images = model.context_stacks(windows.astype(jnp.float32) / 255.0, context + 1)[:, 0]
+        # Each drawn frame with the frames before it: (B, context + 1, H, W, 3), the frame last.
+        windows = jax.vmap(lambda i, t: jax.lax.dynamic_slice_in_dim(frames[i], t - context, context + 1))(
+            trajectory, step
+        )
+        windows = windows.astype(jnp.float32) / 255.0
+        images, rotations = windows[:, -1], targets[trajectory, step]
+        encoder_images = model.context_stacks(windows, context + 1)[:, 0]
         if not spec.roll_augmentation:
             return AmortiseBatch(images, rotations, encoder_images, rotations)
         angles = jax.random.uniform(angle_key, (spec.amortise_batch,), minval=-jnp.pi, maxval=jnp.pi)

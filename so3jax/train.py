@@ -159,11 +159,14 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             "config.model.unpool_with_ground_truth_indices needs config.model.encoder_context=1, got "
             f"{context} (the leak unpools one frame's pools)"
         )
-    if config.get("eval") is not None and context + 1 > config.eval.first_scored_frame:
+    # The method's conditioning frames and the encoder's context before each (so3jax.evaluate).
+    method_frames = evaluate.CONDITIONING_FRAMES[config.model.dynamics]
+    if config.get("eval") is not None and method_frames + context - 1 > config.eval.first_scored_frame:
         raise ValueError(
-            f"config.model.encoder_context ({context}) needs {context + 1} frames before the first scored one, but "
-            f"config.eval.first_scored_frame is {config.eval.first_scored_frame}; use an encoder_context of at most "
-            f"{config.eval.first_scored_frame - 1}"
+            f"config.model.encoder_context ({context}) needs {method_frames + context - 1} frames before the first "
+            f"scored one with config.model.dynamics={config.model.dynamics!r}, but config.eval.first_scored_frame is "
+            f"{config.eval.first_scored_frame}; use an encoder_context of at most "
+            f"{config.eval.first_scored_frame - method_frames + 1}"
         )
     if config.model.unpool_with_ground_truth_indices and config.model.decoder_kind != "mirror":
         raise ValueError(

@@ -188,6 +188,13 @@ def test_an_existing_dataset_is_reused_only_when_it_matches_the_config(tiny_data
         datasets.ensure_dataset(config, show_progress=False)
 
 
+def test_an_encoder_context_reaching_a_scored_frame_is_refused_for_each_method(tiny_dataset):
+    # The LSTM conditions on frames 0 .. 8: one frame of context before frame 0 is one too many.
+    with pytest.raises(ValueError, match=r"encoder_context \(2\) needs 10 frames .*dynamics='lstm'"):
+        train.validate_config(make_config(tiny_dataset, model__dynamics="lstm", model__encoder_context=2))
+    train.validate_config(make_config(tiny_dataset, model__dynamics="neural_ode", model__encoder_context=9))
+
+
 def test_a_window_longer_than_the_trajectories_names_seq_len(tiny_dataset, tmp_path):
     with pytest.raises(ValueError, match=r"^config\.training\.seq_len: a window of 20 frames is longer than the 12"):
         train.train_and_evaluate(make_config(tiny_dataset, training__seq_len=20), tmp_path)
