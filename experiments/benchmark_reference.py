@@ -37,12 +37,15 @@ them (`experiments.train_step_timing`):
   drawn from 4096 uniform random frames with random rotations; an image is one encoded
   frame (each is also decoded once, from its rotation: 64 encoded and 64 decoded images a
   step, against the window step's ``B T`` encoded and ``B (2 T - 1)`` decoded).
+- **amortise, encoder alone**: the step of the stage's second phase
+  (``config.pose_init.amortise_encoder_steps``: the encoder's regression and its update,
+  nothing decoded), on the same frames; an image is one encoded frame.
 
 Both are compared with the paper's step at the pose config's shape (``32x10``, added to
 ``--shapes`` when missing): their images/s over the paper's images/s at 32 x 10, as a
 ratio of medians and as the median of per-round ratios. In every round they are timed
 right beside the paper-architecture step and the paper's step of that shape (order
-``so3jax, fine-tune, amortise, paper``, reversed every other round), after compiling and
+``so3jax, fine-tune, amortise, amortise-encoder, paper``, reversed every other round), after compiling and
 two warm-up steps each. Without the flag none of this runs and the output is as before.
 """
 
@@ -92,6 +95,7 @@ _POSE_FIRST = flags.DEFINE_boolean(
 
 # Frames the amortise step draws its batches from: only a gather of its batch reads them.
 AMORTISE_POOL = 4096
+AMORTISE_SIDES = ("amortise", "amortise-encoder")  # the stage's joint phase, then the encoder's alone
 
 WORKER = pathlib.Path(__file__).with_name("reference_torch_worker.py")
 
@@ -179,15 +183,16 @@ def pose_report(shape: tuple[int, int], steps: dict, seconds: dict) -> None:
 
     Args:
       shape: the paper's step they are compared with (the pose config's batch x frames).
-      steps: ``{"fine-tune": CompiledTrainStep, "amortise": CompiledAmortiseStep}``.
+      steps: ``{"fine-tune": CompiledTrainStep, "amortise": CompiledAmortiseStep,
+        "amortise-encoder": CompiledAmortiseStep}``.
       seconds: the timed rounds: ``seconds[side][shape name]`` a list of rounds, each a list of
-        step times; the pose-first sides are ``"fine-tune"`` and ``"amortise"``, filed under ``shape``.
+        step times; the pose-first sides are the keys of ``steps``, filed under ``shape``.
     """
     batch, frames = shape
     name = f"{batch}x{frames}"
     paper_rounds = seconds["paper"][name]
     paper_rate = batch * frames / statistics.median(t for r in paper_rounds for t in r)
-    images = {"fine-tune": batch * frames, "amortise": steps["amortise"].batch_size}
+    images = {"fine-tune": batch * frames, **{side: steps[side].batch_size for side in AMORTISE_SIDES}}
     print(
         f"pose-first steps (experiments/configs/pose.py) against the paper's step at {name} "
         f"({paper_rate:.1f} images/s):"
@@ -196,7 +201,12 @@ def pose_report(shape: tuple[int, int], steps: dict, seconds: dict) -> None:
         f"{'step':>22s} {'images':>6s} {'s a step':>9s} {'img/s':>8s} {'ratio':>6s}"
         f" {'per-round ratio (median, min-max)':>34s}"
     )
-    for side, label in (("fine-tune", f"fine-tune {name}"), ("amortise", f"amortise {images['amortise']} frames")):
+    labels = {
+        "fine-tune": f"fine-tune {name}",
+        "amortise": f"amortise {images['amortise']} frames",
+        "amortise-encoder": f"encoder alone {images['amortise-encoder']}",
+    }
+    for side, label in labels.items():
         rounds = seconds[side][name]
         step_s = statistics.median(t for r in rounds for t in r)
         ratios = [
@@ -210,7 +220,8 @@ def pose_report(shape: tuple[int, int], steps: dict, seconds: dict) -> None:
         )
     print(
         "images: fine-tune, the B*T window frames a step (as above); amortise, the frames a step encodes (each also "
-        "decoded once, from its rotation). ratio: the step's images/s over the paper's step's (> 1: faster)."
+        "decoded once, from its rotation; the encoder's phase alone decodes none). ratio: the step's images/s over "
+        "the paper's step's (> 1: faster)."
     )
 
 
@@ -229,6 +240,7 @@ def _pose_steps(config, windows: np.ndarray, seed: int) -> dict:
     return {
         "fine-tune": CompiledTrainStep.from_config(config, jnp.asarray(windows)),
         "amortise": CompiledAmortiseStep(config, pool, targets),
+        "amortise-encoder": CompiledAmortiseStep(config, pool, targets, encoder_only=True),
     }
 
 
@@ -273,6 +285,8 @@ def main(argv):
                     tuned, amortised = pose_steps["fine-tune"], pose_steps["amortise"]
                     tuned_losses = [float(tuned.step()["total"]) for _ in range(2)]
                     angles = [float(amortised.step()["rotation_loss_rad"]) for _ in range(2)]
+                    for _ in range(2):
+                        pose_steps["amortise-encoder"].step()
                     print(
                         f"pose-first (experiments/configs/pose.py): fine-tune {name} (time in "
                         f"{pose_config.model.time_unit}, {tuned.spec.rk4_substeps} RK4 substeps, encoder held {tuned.recipe.hold_encoder}, "
@@ -281,13 +295,13 @@ def main(argv):
                         f"(from {AMORTISE_POOL} random frames) compiled in {amortised.compile_seconds:.1f} s, warm-up "
                         f"angles {np.round(angles, 3).tolist()} rad"
                     )
-        seconds = {"so3jax": {}, "paper": {}, "fine-tune": {}, "amortise": {}}
+        seconds = {"so3jax": {}, "paper": {}, "fine-tune": {}, **{side: {} for side in AMORTISE_SIDES}}
         for index in range(_ROUNDS.value):
             for batch, frames in shapes:
                 name = f"{batch}x{frames}"
                 sides = ["so3jax", "paper"]
                 if (batch, frames) == pose_shape:
-                    sides = ["so3jax", "fine-tune", "amortise", "paper"]
+                    sides = ["so3jax", "fine-tune", *AMORTISE_SIDES, "paper"]
                 if index % 2:
                     sides.reverse()
                 for side in sides:

@@ -164,7 +164,9 @@ class CompiledAmortiseStep(_TimedSteps):
 
     The step `so3jax.pose_init.amortise` runs: ``config.pose_init.amortise_batch`` frames
     drawn from ``frames``, each encoded (and regressed onto its rotation) and decoded
-    from its rotation, then one Adam update of the encoder and the decoder. The model
+    from its rotation, then one Adam update of the encoder and the decoder; with
+    ``encoder_only``, the step of the encoder's phase alone (regression and its update
+    only, `so3jax.pose_init.AmortiseStep.encoder_step`). The model
     spec and the stage's sizes come from ``config`` as in training
     (`so3jax.train.model_spec_from_config`, `so3jax.train.pose_init_spec_from_config`);
     the variables are freshly initialised (same shapes, so the same cost).
@@ -172,10 +174,19 @@ class CompiledAmortiseStep(_TimedSteps):
     Attributes:
       spec: the model spec.
       pose_spec: the stage sizes.
+      encoder_only: whether this is the encoder's phase alone.
       compile_seconds: wall time of ``lower(...).compile()``.
     """
 
-    def __init__(self, config: ml_collections.ConfigDict, frames: np.ndarray, targets: np.ndarray, *, dt: float = 1e-3):
+    def __init__(
+        self,
+        config: ml_collections.ConfigDict,
+        frames: np.ndarray,
+        targets: np.ndarray,
+        *,
+        dt: float = 1e-3,
+        encoder_only: bool = False,
+    ):
         """Builds the step and compiles it.
 
         Args:
@@ -183,6 +194,7 @@ class CompiledAmortiseStep(_TimedSteps):
           frames: ``(n, H, W, 3)`` uint8 frames to draw batches from.
           targets: ``(n, 3, 3)`` their rotations.
           dt: the stand-in dataset's frame interval (unused with time in frames).
+          encoder_only: time the encoder's phase alone.
         """
         self.spec = train.model_spec_from_config(config, stand_in_dataset(int(frames.shape[1]), dt))
         self.pose_spec = train.pose_init_spec_from_config(config)
@@ -190,10 +202,10 @@ class CompiledAmortiseStep(_TimedSteps):
         # One trajectory of the n frames (a context encoder stacks each with those before it).
         self.amortise = pose_init.make_amortise_step(self.pose_spec, self.spec, variables, frames[None], targets[None])
         self.params, self.batch_stats, self.opt_state = self.amortise.start(variables)
+        self.encoder_only = encoder_only
         start = time.perf_counter()
-        self.compiled = self.amortise.step.lower(
-            self.params, self.batch_stats, self.opt_state, jax.random.key(0)
-        ).compile()
+        step = self.amortise.encoder_step if encoder_only else self.amortise.step
+        self.compiled = step.lower(self.params, self.batch_stats, self.opt_state, jax.random.key(0)).compile()
         self.compile_seconds = time.perf_counter() - start
         self.index = 0
 
@@ -203,10 +215,13 @@ class CompiledAmortiseStep(_TimedSteps):
         return self.pose_spec.amortise_batch
 
     def step(self) -> dict:
-        """Runs one step to completion; returns ``{"rotation_loss_rad", "reconstruction_mse"}`` (on the device)."""
-        self.params, self.batch_stats, self.opt_state, angle, mse = self.compiled(
+        """Runs one step to completion; returns ``{"rotation_loss_rad", "reconstruction_mse"}`` (on the device).
+
+        The encoder's phase returns ``{"rotation_loss_rad"}`` alone.
+        """
+        self.params, self.batch_stats, self.opt_state, angle, *mse = self.compiled(
             self.params, self.batch_stats, self.opt_state, jax.random.key(self.index)
         )
         self.index += 1
         jax.block_until_ready((self.params, self.batch_stats, self.opt_state))
-        return {"rotation_loss_rad": angle, "reconstruction_mse": mse}
+        return {"rotation_loss_rad": angle, **({"reconstruction_mse": mse[0]} if mse else {})}

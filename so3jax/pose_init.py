@@ -56,6 +56,8 @@ class PoseInitSpec:
       refine_learning_rate: Adam's step size on the rollouts' parameters and ``J``.
       refine_body_learning_rate: Adam's step size on the splats.
       amortise_steps: steps of encoder regression and decoder training.
+      amortise_encoder_steps: further steps of the encoder's regression alone, after
+        those (its cosine decay spans both phases, the decoder's the first).
       amortise_batch: frames a step.
       amortise_learning_rate: Adam's peak step size (cosine decay to 1 % of it).
       roll_augmentation: roll each frame the encoder learns (and its target) by a random
@@ -71,6 +73,7 @@ class PoseInitSpec:
     refine_learning_rate: float = 3e-3
     refine_body_learning_rate: float = 3e-3
     amortise_steps: int = 6000
+    amortise_encoder_steps: int = 0
     amortise_batch: int = 64
     amortise_learning_rate: float = 1e-3
     roll_augmentation: bool = False
@@ -123,7 +126,10 @@ def stage_settings(spec: PoseInitSpec, train_images: np.ndarray, *, encoder_cont
         **label, "amortise_steps": spec.amortise_steps, "amortise_batch": spec.amortise_batch,
         "amortise_learning_rate": spec.amortise_learning_rate, "roll_augmentation": spec.roll_augmentation,
     }  # fmt: skip
-    if encoder_context != 1:  # recorded only when not the one-frame encoder, so older caches still match
+    # Recorded only when not their defaults, so older caches still match.
+    if spec.amortise_encoder_steps:
+        amortise["amortise_encoder_steps"] = spec.amortise_encoder_steps
+    if encoder_context != 1:
         amortise["encoder_context"] = encoder_context
     settings = {"search": search, "refine": refine, "label": label, "amortise": amortise}
     return json.loads(json.dumps(settings))  # tuples as lists, as read back from report.json
@@ -182,35 +188,44 @@ class AmortiseBatch(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class AmortiseStep:
-    """The amortise stage's optimiser, batch, loss and jitted step (`make_amortise_step`).
+    """The amortise stage's optimisers, batch, losses and jitted steps (`make_amortise_step`).
 
     Attributes:
-      optimizer: Adam on a cosine decay from ``spec.amortise_learning_rate`` to 1 % of it
-        over ``spec.amortise_steps``.
+      optimizers: ``{"encoder", "decoder"}``: Adam on a cosine decay from
+        ``spec.amortise_learning_rate`` to 1 % of it, over ``spec.amortise_steps +
+        spec.amortise_encoder_steps`` for the encoder and ``spec.amortise_steps`` for the
+        decoder.
       sample: ``key -> AmortiseBatch``: ``spec.amortise_batch`` frames drawn uniformly
         with replacement from those with an encoder context (and their roll angles).
       loss: ``(params, batch_stats, batch) -> (loss, (batch_stats, mean angle, MSE))``;
         ``params`` is ``{"encoder", "decoder"}``.
       step: jitted ``(params, batch_stats, opt_state, key) -> (params, batch_stats,
-        opt_state, mean angle, MSE)``: `sample`, then one Adam step on `loss`.
+        opt_state, mean angle, MSE)``: `sample`, then one Adam step of each network on `loss`.
+      encoder_step: jitted ``(params, batch_stats, opt_state, key) -> (params,
+        batch_stats, opt_state, mean angle)``: `sample`, then one Adam step of the encoder
+        on the regression term of `loss` alone; the decoder, its statistics and its
+        optimiser state are left as they are.
     """
 
-    optimizer: optax.GradientTransformation
+    optimizers: dict[str, optax.GradientTransformation]
     sample: Callable[[jax.Array], AmortiseBatch]
     loss: Callable
     step: Callable
+    encoder_step: Callable
 
-    def start(self, variables: model.Variables) -> tuple[dict, dict, optax.OptState]:
+    def start(self, variables: model.Variables) -> tuple[dict, dict, dict]:
         """``(params, batch_stats, opt_state)`` of `step` from model variables.
 
         Args:
           variables: model variables; their encoder and decoder are trained.
 
         Returns:
-          The encoder and decoder parameters, the batch statistics and a fresh optimiser state.
+          The encoder and decoder parameters, the batch statistics and fresh optimiser
+          states, ``{"encoder", "decoder"}``.
         """
         params = {"encoder": variables["params"]["encoder"], "decoder": variables["params"]["decoder"]}
-        return params, variables["batch_stats"], self.optimizer.init(params)
+        opt_state = {name: self.optimizers[name].init(params[name]) for name in params}
+        return params, variables["batch_stats"], opt_state
 
 
 def make_amortise_step(
@@ -235,8 +250,11 @@ def make_amortise_step(
     Returns:
       The `AmortiseStep`.
     """
-    schedule = optax.cosine_decay_schedule(spec.amortise_learning_rate, max(1, spec.amortise_steps), alpha=0.01)
-    optimizer = optax.adam(schedule)
+    lengths = {"encoder": spec.amortise_steps + spec.amortise_encoder_steps, "decoder": spec.amortise_steps}
+    optimizers = {
+        name: optax.adam(optax.cosine_decay_schedule(spec.amortise_learning_rate, max(1, length), alpha=0.01))
+        for name, length in lengths.items()
+    }
     frames = jnp.asarray(frames)
     targets = jnp.asarray(targets, jnp.float32)
     context = model_spec.context_frames
@@ -266,26 +284,53 @@ def make_amortise_step(
             images, rotations, augment.roll_images(encoder_images, angles), augment.roll_rotations(rotations, angles)
         )
 
-    def loss(params, batch_stats, batch: AmortiseBatch):
-        full = {"params": {**base_params, **params}, "batch_stats": batch_stats}
+    def regression(encoder_params, batch_stats, batch: AmortiseBatch):
+        """The encoder's chordal distances to its targets, and its batch statistics."""
+        full = {"params": {**base_params, "encoder": encoder_params}, "batch_stats": batch_stats}
         encoded, encoder_stats = model.encode(model_spec, full, batch.encoder_images, train=True)
+        return jnp.sqrt(jnp.sum((encoded - batch.encoder_rotations) ** 2, axis=(-2, -1)) + 1e-8), encoder_stats
+
+    def mean_angle(chordal):
+        # chord = 2 sqrt(2) sin(theta / 2), reported as the angle.
+        return jnp.mean(2.0 * jnp.arcsin(jnp.clip(chordal / (2.0 * jnp.sqrt(2.0)), 0.0, 1.0)))
+
+    def loss(params, batch_stats, batch: AmortiseBatch):
+        chordal, encoder_stats = regression(params["encoder"], batch_stats, batch)
+        full = {"params": {**base_params, **params}, "batch_stats": batch_stats}
         decoded, decoder_stats = model.decode(model_spec, full, batch.rotations, train=True)
-        chordal = jnp.sqrt(jnp.sum((encoded - batch.encoder_rotations) ** 2, axis=(-2, -1)) + 1e-8)
         reconstruction = jnp.mean((decoded - batch.images) ** 2)
         stats = {"encoder": encoder_stats, "decoder": decoder_stats}
-        # chord = 2 sqrt(2) sin(theta / 2), reported as the angle.
-        angle = 2.0 * jnp.arcsin(jnp.clip(chordal / (2.0 * jnp.sqrt(2.0)), 0.0, 1.0))
-        return jnp.mean(chordal) + reconstruction, (stats, jnp.mean(angle), reconstruction)
+        return jnp.mean(chordal) + reconstruction, (stats, mean_angle(chordal), reconstruction)
+
+    def adam(name, grads, opt_state, params):
+        updates, state = optimizers[name].update(grads, opt_state[name], params[name])
+        return optax.apply_updates(params[name], updates), state
 
     @jax.jit
     def step(params, batch_stats, opt_state, step_key):
         (_, (stats, rotation_loss, reconstruction)), grads = jax.value_and_grad(loss, has_aux=True)(
             params, batch_stats, sample(step_key)
         )
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), stats, opt_state, rotation_loss, reconstruction
+        moved = {name: adam(name, grads[name], opt_state, params) for name in params}
+        params, opt_state = ({name: moved[name][i] for name in moved} for i in (0, 1))
+        return params, stats, opt_state, rotation_loss, reconstruction
 
-    return AmortiseStep(optimizer=optimizer, sample=sample, loss=loss, step=step)
+    @jax.jit
+    def encoder_step(params, batch_stats, opt_state, step_key):
+        def encoder_loss(encoder_params):
+            chordal, encoder_stats = regression(encoder_params, batch_stats, sample(step_key))
+            return jnp.mean(chordal), (encoder_stats, mean_angle(chordal))
+
+        (_, (encoder_stats, rotation_loss)), grads = jax.value_and_grad(encoder_loss, has_aux=True)(params["encoder"])
+        encoder_params, encoder_state = adam("encoder", grads, opt_state, params)
+        return (
+            {**params, "encoder": encoder_params},
+            {**batch_stats, "encoder": encoder_stats},
+            {**opt_state, "encoder": encoder_state},
+            rotation_loss,
+        )
+
+    return AmortiseStep(optimizers=optimizers, sample=sample, loss=loss, step=step, encoder_step=encoder_step)
 
 
 def amortise(
@@ -307,10 +352,14 @@ def amortise(
     frames' fit less (BUILD_NOTES.md, "Learning: pose discovery", measured with the
     geodesic angle itself, whose gradient is unbounded at zero; the chord is smooth).
     Both learning rates decay on a cosine from ``spec.amortise_learning_rate`` to 1 % of
-    it. With ``spec.roll_augmentation`` the encoder's frames (and targets) are
+    it. After ``spec.amortise_steps`` of that loss the encoder regresses alone for
+    ``spec.amortise_encoder_steps`` more (at about 1.6 times the steps a second: the
+    decoder is most of a step's cost), its decay spanning both phases, the decoder's
+    the first; the fine-tuning trains the decoder further. With ``spec.roll_augmentation`` the encoder's frames (and targets) are
     rolled by a random angle (`so3jax.augment`); the decoder always learns unrolled frames,
     since a bilinear roll is a render only to about 1e-3 of pixel MSE. The step is
-    `make_amortise_step`'s; step ``i`` draws its batch with ``fold_in(key, i)``.
+    `make_amortise_step`'s (``step``, then ``encoder_step``); step ``i`` of either phase
+    draws its batch with ``fold_in(key, i)``.
 
     Args:
       spec: sizes.
@@ -323,25 +372,40 @@ def amortise(
 
     Returns:
       ``(variables, {"rotation_loss_rad", "reconstruction_mse"})``: the last 100 steps'
-      mean angle between encoded and target rotations, and mean decoder MSE.
+      mean angle between encoded and target rotations, and the decoder's mean MSE over
+      the last 100 steps that trained it (absent without such steps).
     """
     amortise_step = make_amortise_step(spec, model_spec, variables, frames, targets)
     params, batch_stats, opt_state = amortise_step.start(variables)
-    history = []
-    progress = tqdm(range(spec.amortise_steps), desc="amortise", unit="step", disable=not show_progress)
+    joint, total = spec.amortise_steps, spec.amortise_steps + spec.amortise_encoder_steps
+    angles, errors = [], []  # (step, value), every 50th step and the last 100 of each phase
+    progress = tqdm(range(total), desc="amortise", unit="step", disable=not show_progress)
     for index in progress:
-        params, batch_stats, opt_state, rotation_loss, reconstruction = amortise_step.step(
-            params, batch_stats, opt_state, jax.random.fold_in(key, index)
-        )
-        if index % 50 == 0 or index >= spec.amortise_steps - 100:
-            history.append((index, float(rotation_loss), float(reconstruction)))
-            progress.set_postfix(angle=f"{history[-1][1]:.3f}", mse=f"{history[-1][2]:.4f}")
-    tail = [h for h in history if h[0] >= spec.amortise_steps - 100] or history[-1:]
-    figures = {
-        "rotation_loss_rad": float(np.mean([h[1] for h in tail])),
-        "reconstruction_mse": float(np.mean([h[2] for h in tail])),
-    }
+        step_key = jax.random.fold_in(key, index)
+        logged = index % 50 == 0 or joint - 100 <= index < joint or index >= total - 100
+        if index < joint:
+            params, batch_stats, opt_state, rotation_loss, reconstruction = amortise_step.step(
+                params, batch_stats, opt_state, step_key
+            )
+            if logged:
+                errors.append((index, float(reconstruction)))
+        else:
+            params, batch_stats, opt_state, rotation_loss = amortise_step.encoder_step(
+                params, batch_stats, opt_state, step_key
+            )
+        if logged:
+            angles.append((index, float(rotation_loss)))
+            progress.set_postfix(angle=f"{angles[-1][1]:.3f}", **({"mse": f"{errors[-1][1]:.4f}"} if errors else {}))
+    figures = {"rotation_loss_rad": _tail_mean(angles, total)}
+    if errors:
+        figures["reconstruction_mse"] = _tail_mean(errors, joint)
     return {"params": {**variables["params"], **params}, "batch_stats": batch_stats}, figures
+
+
+def _tail_mean(history: list[tuple[int, float]], end: int) -> float:
+    """The mean of ``history``'s values over its steps in ``[end - 100, end)`` (else its last)."""
+    tail = [value for step, value in history if end - 100 <= step < end] or [history[-1][1]]
+    return float(np.mean(tail))
 
 
 def run_pose_init(

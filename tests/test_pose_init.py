@@ -16,7 +16,7 @@ from so3jax import inertia, model, pose_init, pose_search, train
 
 TINY_POSE_INIT = dict(
     enabled=True, search_trajectories=2, grid_size=256, num_neighbours=8, num_splats=16, search_rounds=2,
-    refine_steps=50, amortise_steps=4, amortise_batch=4, search_restarts=1,
+    refine_steps=50, amortise_steps=4, amortise_encoder_steps=2, amortise_batch=4, search_restarts=1,
 )  # fmt: skip
 
 
@@ -53,6 +53,7 @@ def test_a_pose_first_run_starts_from_its_stages_and_reuses_them_on_resume(pose_
     report = json.loads((cache / "report.json").read_text())
     assert set(report) == {"search", "refine", "label", "amortise"}
     assert report["label"]["trajectories"] == 7  # every training trajectory of the 10 (test 0.2, val 0.1)
+    assert report["amortise"]["settings"]["amortise_encoder_steps"] == 2
     with np.load(cache / "label.npz") as labels:
         rotations = labels["rotations"]
     assert rotations.shape == (7, 12, 3, 3)
@@ -221,3 +222,73 @@ def test_the_amortise_step_is_the_chordal_regression_plus_the_decoder_mse_under_
         jax.device_get(trained["batch_stats"]),
         jax.device_get({"encoder": encoder_stats, "decoder": decoder_stats}),
     )
+
+
+def test_the_encoder_alone_phase_regresses_the_encoder_and_leaves_the_decoder_as_the_joint_phase_left_it():
+    model_spec = model.ModelSpec()
+    variables = jax.jit(lambda key: model.init_variables(model_spec, key=key))(jax.random.key(0))
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (1, 6, 28, 28, 3), dtype=np.uint8)
+    targets = ScipyRotation.random(6, random_state=1).as_matrix().astype(np.float32)[None]
+    key = jax.random.key(3)
+    joint = pose_init.PoseInitSpec(amortise_steps=1, amortise_batch=4)
+    phased = pose_init.PoseInitSpec(amortise_steps=1, amortise_encoder_steps=1, amortise_batch=4)
+    after_joint, joint_figures = pose_init.amortise(
+        joint, model_spec, variables, frames, targets, key=key, show_progress=False
+    )
+    trained, figures = pose_init.amortise(phased, model_spec, variables, frames, targets, key=key, show_progress=False)
+    assert "reconstruction_mse" in figures and figures["reconstruction_mse"] == joint_figures["reconstruction_mse"]
+    for tree in ("params", "batch_stats"):
+        same = jax.tree.map(np.array_equal, jax.device_get(trained[tree]["decoder"]),
+                            jax.device_get(after_joint[tree]["decoder"]))  # fmt: skip
+        assert all(jax.tree.leaves(same)), tree
+
+    # The encoder's second step is Adam's second on the regression term alone, at the
+    # encoder's cosine over both phases: lr(1) = lr0 (0.01 + 0.99 (1 + cos(pi / 2)) / 2).
+    built = pose_init.make_amortise_step(phased, model_spec, variables, frames, targets)
+    first = built.sample(jax.random.fold_in(key, 0))
+    second = jax.device_get(built.sample(jax.random.fold_in(key, 1)))
+
+    def regression(encoder, batch, stats):
+        full = {"params": {**variables["params"], "encoder": encoder}, "batch_stats": stats}
+        rotations, _ = model.encode(model_spec, full, batch.encoder_images, train=True)
+        return jnp.mean(jnp.linalg.norm((rotations - batch.encoder_rotations).reshape(-1, 9), axis=-1))
+
+    def full_loss(encoder):  # the joint phase's loss, as the encoder sees it
+        full = {"params": {**variables["params"], "encoder": encoder}, "batch_stats": variables["batch_stats"]}
+        images, _ = model.decode(model_spec, full, first.rotations, train=True)
+        return regression(encoder, first, variables["batch_stats"]) + jnp.mean((images - first.images) ** 2)
+
+    start = jax.device_get(variables["params"]["encoder"])
+    g1 = jax.device_get(jax.jit(jax.grad(full_loss))(start))
+    after_first = jax.device_get(after_joint["params"]["encoder"])
+    g2 = jax.device_get(jax.jit(jax.grad(regression))(after_first, second, after_joint["batch_stats"]))
+    rate = 1e-3 * (0.01 + 0.99 * 0.5 * (1 + np.cos(np.pi / 2)))
+    for moved, before, a, b in zip(*(jax.tree.leaves(t) for t in (trained["params"]["encoder"], after_first, g1, g2)),
+                                   strict=True):  # fmt: skip
+        a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+        m = 0.1 * 0.9 * a + 0.1 * b  # Adam's moments after two steps, bias-corrected below
+        v = 0.001 * 0.999 * a**2 + 0.001 * b**2
+        expected = -rate * (m / (1 - 0.9**2)) / (np.sqrt(v / (1 - 0.999**2)) + 1e-8)
+        clear = (np.abs(a) > 1e-5) & (np.abs(b) > 1e-5)
+        step = np.asarray(moved, np.float64) - np.asarray(before, np.float64)
+        np.testing.assert_allclose(step[clear], expected[clear], rtol=2e-3, atol=1e-7)
+
+
+def test_the_encoder_alone_phase_is_recorded_in_the_amortise_settings_only_when_set():
+    images = np.zeros((3, 4, 8, 8, 3), np.uint8)
+    base = pose_init.stage_settings(pose_init.PoseInitSpec(), images)
+    assert "amortise_encoder_steps" not in base["amortise"]  # caches made before the phase existed still match
+    phased = pose_init.stage_settings(pose_init.PoseInitSpec(amortise_encoder_steps=5), images)
+    assert pose_init._changed_fields(base["amortise"], phased["amortise"]) == ["amortise_encoder_steps"]
+    assert phased["label"] == base["label"]
+
+
+def test_a_negative_encoder_phase_is_named_before_work_starts(tiny_dataset):
+    config = test_config.get_config()
+    with config.unlocked():
+        config.dataset.path = str(tiny_dataset)
+        config.pose_init.update(TINY_POSE_INIT)
+        config.pose_init.amortise_encoder_steps = -1
+    with pytest.raises(ValueError, match="config.pose_init.amortise_encoder_steps must be non-negative, got -1"):
+        train.validate_config(config)

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 
 from experiments.configs import pose
-from experiments.train_step_timing import CompiledTrainStep
+from experiments.train_step_timing import CompiledAmortiseStep, CompiledTrainStep
 
 
 def _host(tree):
@@ -28,3 +28,21 @@ def test_the_pose_config_step_holds_the_encoder_and_j_and_trains_the_decoder():
     assert same(before["inertia"], after["inertia"])
     moved = jax.tree.map(lambda a, b: np.abs(a - b).max(), before["decoder"], after["decoder"])
     assert max(jax.tree.leaves(moved)) > 0
+
+
+def test_the_timed_encoder_phase_moves_the_encoder_alone_and_the_joint_step_both_networks():
+    config = pose.get_config()
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, size=(12, 28, 28, 3), dtype=np.uint8)
+    targets = np.linalg.qr(rng.normal(size=(12, 3, 3)))[0].astype(np.float32)
+    targets *= np.sign(np.linalg.det(targets))[:, None, None]
+    for encoder_only in (True, False):
+        timed = CompiledAmortiseStep(config, frames, targets, encoder_only=encoder_only)
+        before = _host(timed.params)
+        figures = timed.step()
+        assert ("reconstruction_mse" in figures) is not encoder_only
+        moved = {name: max(jax.tree.leaves(jax.tree.map(lambda a, b: np.abs(a - b).max(), before[name],
+                                                         _host(timed.params[name]))))
+                 for name in ("encoder", "decoder")}  # fmt: skip
+        assert moved["encoder"] > 0
+        assert bool(moved["decoder"] == 0) is encoder_only, moved

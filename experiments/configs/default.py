@@ -122,6 +122,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.pose_init.smoothness_weight = 20.0  # x squared transition angle, against 1e3 x MSE
     config.pose_init.refine_steps = 600  # photometric refinement of trajectories, J and splats
     config.pose_init.amortise_steps = 6000  # cosine-decayed Adam steps of encoder and decoder
+    config.pose_init.amortise_encoder_steps = 0  # then steps of the encoder alone (cheaper)
     config.pose_init.amortise_batch = 64
     config.pose_init.roll_augmentation = False  # camera-roll augmentation of the encoder's frames
     # Keep the stages' J through the fine-tuning (the paper's losses moved it away from the
