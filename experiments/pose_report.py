@@ -5,9 +5,10 @@
 Reads the stage caches of a pose-first run (``DIR/pose_init/``, so3jax/pose_init.py) and
 scores each stage's poses of the training trajectories it labelled against the dataset's
 true rotations, after the two-sided alignment of so3jax.alignment (the poses are in the
-splat body's frame): mean and median angle, the fraction of frames within 0.2 rad, and,
-for the stages that fit J, the normalised moments and principal-axis angles against the
-truth. Diagnostics only: training never reads the true rotations.
+splat body's frame): mean and median angle, the fraction of frames within 0.2 rad, how
+the frames beyond it gather in a few trajectories (`concentration`), and, for the stages
+that fit J, the normalised moments and principal-axis angles against the truth.
+Diagnostics only: training never reads the true rotations.
 """
 
 import json
@@ -20,6 +21,31 @@ from so3jax import alignment, data, windows
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A pose-first run directory.", required=True)
 STAGES = ("search", "refine", "label")
+
+
+def concentration(angles: np.ndarray, *, threshold: float = 0.2, worst: float = 0.1) -> dict:
+    """How the frames off by more than ``threshold`` gather in a few trajectories.
+
+    Args:
+      angles: ``(N, T)`` each frame's angle to the aligned truth, radians.
+      threshold: a frame beyond it is a miss.
+      worst: the share of trajectories, those with the largest mean angle, counted.
+
+    Returns:
+      ``{"worst_trajectory_mean_rad", "worst_share", "share_of_misses_in_worst"}``: the
+      largest mean angle of one trajectory, ``worst``, and the share of all misses that
+      lie in the ``ceil(worst N)`` worst trajectories (``nan`` without misses).
+    """
+    angles = np.asarray(angles, np.float64)
+    means = angles.mean(axis=1)
+    count = int(np.ceil(worst * len(means)))
+    misses = angles > threshold
+    in_worst = misses[np.argsort(means)[len(means) - count :]].sum()
+    return {
+        "worst_trajectory_mean_rad": float(means.max()),
+        "worst_share": worst,
+        "share_of_misses_in_worst": float(in_worst / misses.sum()) if misses.any() else float("nan"),
+    }
 
 
 def stage_report(workdir: pathlib.Path) -> dict:
@@ -50,6 +76,7 @@ def stage_report(workdir: pathlib.Path) -> dict:
             "mean_rad": fit.residual_rad,
             "median_rad": float(np.median(fit.angles_rad)),
             "fraction_within_0.2_rad": float(np.mean(fit.angles_rad < 0.2)),
+            **concentration(fit.angles_rad.reshape(rotations.shape[:2])),
         }
         if fitted is not None:
             figures["inertia"] = alignment.compare_inertia(fitted, np.linalg.inv(dataset.inverse_inertia), fit.body)
@@ -66,7 +93,9 @@ def main(argv):
     for stage, figures in report.items():
         line = (
             f"{stage:7s} {figures['trajectories']:4d} trajectories: mean {figures['mean_rad']:.3f} rad, median "
-            f"{figures['median_rad']:.3f}, within 0.2 rad {100 * figures['fraction_within_0.2_rad']:.1f} %"
+            f"{figures['median_rad']:.3f}, within 0.2 rad {100 * figures['fraction_within_0.2_rad']:.1f} %; "
+            f"{100 * figures['share_of_misses_in_worst']:.0f} % of the frames beyond it in the worst "
+            f"{100 * figures['worst_share']:.0f} % of trajectories (worst mean {figures['worst_trajectory_mean_rad']:.2f} rad)"
         )
         if "inertia" in figures:
             moments = ", ".join(f"{m:.3f}" for m in figures["inertia"]["learned_normalised_moments"])

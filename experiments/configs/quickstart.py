@@ -23,8 +23,8 @@ def get_config():
     """Returns the quickstart config."""
     config = pose.get_config("uniform_prism")
     config.dataset.generation.num_trajectories = 200
-    # The one-frame encoder, as the quickstart's figures in the README were measured;
-    # pose.py's five-frame encoder has not been measured at this budget.
+    # The one-frame encoder: at this budget pose.py's five frames were better on the 20
+    # validation trajectories and worse on the 40 test ones (BUILD_NOTES.md, "Quickstart").
     config.model.encoder_context = 1
     config.pose_init.amortise_steps = QUICKSTART_AMORTISE_STEPS
     config.training.num_steps = QUICKSTART_STEPS
