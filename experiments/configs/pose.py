@@ -36,6 +36,11 @@ def get_config(preset: str = "uniform_prism"):
     # Chosen on validation (uniform prism and nu cube: residual, 30-step MSE and floor all
     # lower than at 6000; BUILD_NOTES.md, "A longer amortisation of the encoder").
     config.pose_init.amortise_steps = 12000
+    # Then 12000 steps of the encoder's regression alone (about 1.6x the joint step's rate):
+    # chosen on validation (uniform prism and nu cube: residual, fraction within 0.2 and
+    # floor lower on both, 30-step MSE 50.51 against 57.32 on the nu cube and 32.95 against
+    # 32.55 on the prism; BUILD_NOTES.md, "The encoder's regression alone").
+    config.pose_init.amortise_encoder_steps = 12000
     config.optimizer.learning_rate_networks = 3e-4
     config.optimizer.learning_rate_dynamics = 3e-4
     config.optimizer.lr_warmup_steps = 100
