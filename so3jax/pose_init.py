@@ -15,7 +15,8 @@ rotation, momentum or inertia is read):
    a trajectory fit with ``J`` held);
 4. **amortise**: the paper's encoder regressed onto the fitted rotations (with the
    camera-roll augmentation of `so3jax.augment`), and the decoder trained to draw each
-   frame from its fitted rotation.
+   frame from its fitted rotation; then, for ``amortise_encoder_steps``, the encoder's
+   regression alone.
 
 The result is a set of model variables (encoder, decoder, ``J``) in the splat body's
 frame; `so3jax.train` then fine-tunes them with the paper's five losses. Every stage's
