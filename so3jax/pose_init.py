@@ -356,8 +356,8 @@ def amortise(
     it. After ``spec.amortise_steps`` of that loss the encoder regresses alone for
     ``spec.amortise_encoder_steps`` more (at about 1.6 times the steps a second: the
     decoder is most of a step's cost), its decay spanning both phases, the decoder's
-    the first; the fine-tuning trains the decoder further. With ``spec.roll_augmentation`` the encoder's frames (and targets) are
-    rolled by a random angle (`so3jax.augment`); the decoder always learns unrolled frames,
+    the first; the fine-tuning trains the decoder further. With
+    ``spec.roll_augmentation`` the encoder's frames (and targets) are rolled by a random angle (`so3jax.augment`); the decoder always learns unrolled frames,
     since a bilinear roll is a render only to about 1e-3 of pixel MSE. The step is
     `make_amortise_step`'s (``step``, then ``encoder_step``); step ``i`` of either phase
     draws its batch with ``fold_in(key, i)``.
@@ -404,9 +404,9 @@ def amortise(
 
 
 def _tail_mean(history: list[tuple[int, float]], end: int) -> float:
-    """The mean of ``history``'s values over its steps in ``[end - 100, end)`` (else its last)."""
-    tail = [value for step, value in history if end - 100 <= step < end] or [history[-1][1]]
-    return float(np.mean(tail))
+    """The mean of ``history``'s values over its steps in ``[end - 100, end)`` (else its last; nan if empty)."""
+    tail = [value for step, value in history if end - 100 <= step < end] or [value for _, value in history[-1:]]
+    return float(np.mean(tail)) if tail else float("nan")
 
 
 def run_pose_init(

@@ -292,3 +292,15 @@ def test_a_negative_encoder_phase_is_named_before_work_starts(tiny_dataset):
         config.pose_init.amortise_encoder_steps = -1
     with pytest.raises(ValueError, match="config.pose_init.amortise_encoder_steps must be non-negative, got -1"):
         train.validate_config(config)
+
+
+def test_an_amortisation_of_no_steps_leaves_the_variables_and_reports_no_angle():
+    model_spec = model.ModelSpec()
+    variables = jax.jit(lambda key: model.init_variables(model_spec, key=key))(jax.random.key(0))
+    frames = np.zeros((1, 3, 28, 28, 3), np.uint8)
+    targets = np.broadcast_to(np.eye(3, dtype=np.float32), (1, 3, 3, 3))
+    spec = pose_init.PoseInitSpec(amortise_steps=0, amortise_encoder_steps=0)
+    trained, figures = pose_init.amortise(spec, model_spec, variables, frames, targets, key=jax.random.key(1),
+                                          show_progress=False)  # fmt: skip
+    assert all(jax.tree.leaves(jax.tree.map(np.array_equal, jax.device_get(trained), jax.device_get(variables))))
+    assert np.isnan(figures["rotation_loss_rad"]) and "reconstruction_mse" not in figures
