@@ -30,19 +30,17 @@ def test_the_pose_config_step_holds_the_encoder_and_j_and_trains_the_decoder():
     assert max(jax.tree.leaves(moved)) > 0
 
 
-def test_the_timed_encoder_phase_moves_the_encoder_alone_and_the_joint_step_both_networks():
+def test_the_timed_encoder_phase_moves_the_encoder_alone():
+    # The joint step (both networks) is make_amortise_step's, tested in tests/test_pose_init.py.
     config = pose.get_config()
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, size=(12, 28, 28, 3), dtype=np.uint8)
     targets = np.linalg.qr(rng.normal(size=(12, 3, 3)))[0].astype(np.float32)
     targets *= np.sign(np.linalg.det(targets))[:, None, None]
-    for encoder_only in (True, False):
-        timed = CompiledAmortiseStep(config, frames, targets, encoder_only=encoder_only)
-        before = _host(timed.params)
-        figures = timed.step()
-        assert ("reconstruction_mse" in figures) is not encoder_only
-        moved = {name: max(jax.tree.leaves(jax.tree.map(lambda a, b: np.abs(a - b).max(), before[name],
-                                                         _host(timed.params[name]))))
-                 for name in ("encoder", "decoder")}  # fmt: skip
-        assert moved["encoder"] > 0
-        assert bool(moved["decoder"] == 0) is encoder_only, moved
+    timed = CompiledAmortiseStep(config, frames, targets, encoder_only=True)
+    before = _host(timed.params)
+    assert set(timed.step()) == {"rotation_loss_rad"}
+    moved = {name: max(jax.tree.leaves(jax.tree.map(lambda a, b: np.abs(a - b).max(), before[name],
+                                                     _host(timed.params[name]))))
+             for name in ("encoder", "decoder")}  # fmt: skip
+    assert moved["encoder"] > 0 and moved["decoder"] == 0, moved
