@@ -45,8 +45,8 @@ Both are compared with the paper's step at the pose config's shape (``32x10``, a
 ``--shapes`` when missing): their images/s over the paper's images/s at 32 x 10, as a
 ratio of medians and as the median of per-round ratios. In every round they are timed
 right beside the paper-architecture step and the paper's step of that shape (order
-``so3jax, fine-tune, amortise, amortise-encoder, paper``, reversed every other round), after compiling and
-two warm-up steps each. Without the flag none of this runs and the output is as before.
+``so3jax, fine-tune, amortise, amortise-encoder, paper``, reversed every other round),
+after compiling and two warm-up steps each. Without the flag none of this runs and the output is as before.
 """
 
 import os

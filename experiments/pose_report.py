@@ -93,10 +93,14 @@ def main(argv):
     for stage, figures in report.items():
         line = (
             f"{stage:7s} {figures['trajectories']:4d} trajectories: mean {figures['mean_rad']:.3f} rad, median "
-            f"{figures['median_rad']:.3f}, within 0.2 rad {100 * figures['fraction_within_0.2_rad']:.1f} %; "
-            f"{100 * figures['share_of_misses_in_worst']:.0f} % of the frames beyond it in the worst "
-            f"{100 * figures['worst_share']:.0f} % of trajectories (worst mean {figures['worst_trajectory_mean_rad']:.2f} rad)"
+            f"{figures['median_rad']:.3f}, within 0.2 rad {100 * figures['fraction_within_0.2_rad']:.1f} %"
         )
+        if figures["fraction_within_0.2_rad"] < 1:
+            line += (
+                f"; {100 * figures['share_of_misses_in_worst']:.0f} % of the frames beyond it in the worst "
+                f"{100 * figures['worst_share']:.0f} % of trajectories (worst mean "
+                f"{figures['worst_trajectory_mean_rad']:.2f} rad)"
+            )
         if "inertia" in figures:
             moments = ", ".join(f"{m:.3f}" for m in figures["inertia"]["learned_normalised_moments"])
             truth = ", ".join(f"{m:.3f}" for m in figures["inertia"]["true_normalised_moments"])

@@ -312,9 +312,10 @@ def make_amortise_step(
         (_, (stats, rotation_loss, reconstruction)), grads = jax.value_and_grad(loss, has_aux=True)(
             params, batch_stats, sample(step_key)
         )
-        moved = {name: adam(name, grads[name], opt_state, params) for name in params}
-        params, opt_state = ({name: moved[name][i] for name in moved} for i in (0, 1))
-        return params, stats, opt_state, rotation_loss, reconstruction
+        moved, opt_state = {}, dict(opt_state)
+        for name in params:
+            moved[name], opt_state[name] = adam(name, grads[name], opt_state, params)
+        return moved, stats, opt_state, rotation_loss, reconstruction
 
     @jax.jit
     def encoder_step(params, batch_stats, opt_state, step_key):

@@ -180,7 +180,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
                 raise ValueError(f"config.pose_init.{field} must be positive, got {config.pose_init[field]!r}")
         for field in ("label_trajectories", "refine_steps", "amortise_steps", "amortise_encoder_steps",
                       "search_restart_rounds"):  # fmt: skip
-            if not int(config.pose_init.get(field, 0)) >= 0:
+            if not int(config.pose_init[field]) >= 0:
                 raise ValueError(f"config.pose_init.{field} must be non-negative, got {config.pose_init[field]!r}")
         if not config.pose_init.num_neighbours <= config.pose_init.grid_size:
             raise ValueError("config.pose_init.num_neighbours must not exceed config.pose_init.grid_size")
@@ -243,7 +243,7 @@ def pose_init_spec_from_config(config: ml_collections.ConfigDict) -> pose_init.P
         search=search, fit=trajectory_fit.FitSpec(), search_trajectories=int(fields.search_trajectories),
         label_trajectories=int(fields.label_trajectories), refine_steps=int(fields.refine_steps),
         amortise_steps=int(fields.amortise_steps), amortise_batch=int(fields.amortise_batch),
-        amortise_encoder_steps=int(fields.get("amortise_encoder_steps", 0)),
+        amortise_encoder_steps=int(fields.amortise_encoder_steps),
         roll_augmentation=bool(fields.roll_augmentation),
     )  # fmt: skip
 

@@ -10,10 +10,10 @@ finds every training frame's pose from pixels (a splat body by hard EM over an S
 with a Viterbi path per trajectory, then rigid-body trajectories and one J fitted through
 the poses and refined against the pixels), regresses the paper's encoder (here seeing each
 frame with the four before it) onto the poses and trains the paper's decoder from them,
-then regresses the encoder alone for as many steps again, and starts J from the fit; then it fine-tunes the whole model with the paper's losses.
-Time is measured in frames (so3jax.model), so J's scale, which images cannot fix, is set
-to unit trace. Figures and times on 2 CPU
-cores: README.md, "Results".
+then regresses the encoder alone for as many steps again, and starts J from the fit;
+then it fine-tunes the whole model with the paper's losses. Time is measured in frames
+(so3jax.model), so J's scale, which images cannot fix, is set to unit trace. Figures and
+times on 2 CPU cores: README.md, "Results".
 """
 
 from experiments.configs import default
