@@ -13,7 +13,8 @@ train and validation figures mean the encoder underfits rather than overfits; a 
 of large angles is frames whose pose one image cannot tell. ``--context=5 --offset=4``
 trains the model's context encoder instead (each frame with the four before it,
 `so3jax.model.ModelSpec.encoder_context`; here a trajectory's first frames repeat its
-frame 0 in place of the frames they lack). It reads the true rotations,
+frame 0 in place of the frames they lack); ``--stride=2`` stacks every second frame
+instead, a context that reaches twice as far back for the same input. It reads the true rotations,
 so it is a measurement of the encoder and its loss, never a way to train the model.
 """
 
@@ -40,6 +41,7 @@ _LOSS = flags.DEFINE_enum(
 )
 _EVERY = flags.DEFINE_integer("report_every", 1000, "steps between reports")
 _CONTEXT = flags.DEFINE_integer("context", 1, "frames the encoder sees for one rotation, stacked on the channels")
+_STRIDE = flags.DEFINE_integer("stride", 1, "frames between two stacked frames")
 _OFFSET = flags.DEFINE_integer(
     "offset", 0, "place of the encoded frame in its stack: context - 1 is the model's (the frames before it only)"
 )
@@ -76,12 +78,15 @@ def main(argv):
     context, offset, num_frames = _CONTEXT.value, _OFFSET.value, dataset.images.shape[1]
     if not 0 <= offset < context:
         raise app.UsageError(f"--offset={offset} must be in 0 .. --context - 1 = {context - 1}")
+    if _STRIDE.value < 1:
+        raise app.UsageError(f"--stride={_STRIDE.value} must be a positive number of frames")
 
     def stack(trajectories):
-        # (n, T, H, W, 3) -> (n, T, H, W, 3 context): frame t with frames t - offset ..
-        # t - offset + context - 1 on the channels, oldest first (so3jax.model.context_stacks),
+        # (n, T, H, W, 3) -> (n, T, H, W, 3 context): frame t with frames t + stride (j - offset),
+        # j = 0 .. context - 1, on the channels, oldest first (so3jax.model.context_stacks),
         # indices clamped to the trajectory, so every frame has a stack.
-        index = np.clip(np.arange(num_frames)[:, None] - offset + np.arange(context), 0, num_frames - 1)
+        offsets = _STRIDE.value * (np.arange(context) - offset)
+        index = np.clip(np.arange(num_frames)[:, None] + offsets, 0, num_frames - 1)
         stacked = np.moveaxis(trajectories[:, index], 2, -2)  # (n, T, H, W, context, 3)
         return stacked.reshape(*trajectories.shape[:2], size, size, 3 * context)
 

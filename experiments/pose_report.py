@@ -8,18 +8,27 @@ true rotations, after the two-sided alignment of so3jax.alignment (the poses are
 splat body's frame): mean and median angle, the fraction of frames within 0.2 rad, how
 the frames beyond it gather in a few trajectories (`concentration`), and, for the stages
 that fit J, the normalised moments and principal-axis angles against the truth.
+``--photometric`` also renders the refined splat body at every labelled pose and asks
+whether the pixels could have told the bad labels (`photometric_check`): the rank
+correlation of each trajectory's pixel MSE with its angle, and the share of misses a
+filter dropping the worst-fitting 10 % of trajectories would remove.
 Diagnostics only: training never reads the true rotations.
 """
 
 import json
 import pathlib
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from so3jax import alignment, data, windows
+from so3jax import alignment, data, splats, windows
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A pose-first run directory.", required=True)
+_PHOTOMETRIC = flags.DEFINE_bool(
+    "photometric", False, "also render the refined body at the labels and score the pixels as a filter of them"
+)
 STAGES = ("search", "refine", "label")
 
 
@@ -48,8 +57,69 @@ def concentration(angles: np.ndarray, *, threshold: float = 0.2, worst: float = 
     }
 
 
-def stage_report(workdir: pathlib.Path) -> dict:
-    """``{stage: figures}`` for every stage cache present in ``workdir/pose_init``."""
+def rank_correlation(first: np.ndarray, second: np.ndarray) -> float:
+    """Spearman's rank correlation of two 1-D arrays (ranks by sorting; ties broken by order)."""
+
+    def ranks(values):
+        return np.argsort(np.argsort(values, kind="stable"), kind="stable").astype(np.float64)
+
+    return float(np.corrcoef(ranks(first), ranks(second))[0, 1])
+
+
+def photometric_check(
+    frames: np.ndarray,
+    rotations: np.ndarray,
+    body: splats.SplatBody,
+    camera: splats.Camera,
+    angles: np.ndarray,
+    *,
+    threshold: float = 0.2,
+    worst: float = 0.1,
+    chunk: int = 8,
+) -> dict:
+    """Could the pixels have told the labels that miss? The body rendered at each label.
+
+    Args:
+      frames: ``(N, T, H, W, 3)`` uint8 labelled trajectories.
+      rotations: ``(N, T, 3, 3)`` their labels, in the body's frame.
+      body: the refined splat body.
+      camera: the datasets' camera.
+      angles: ``(N, T)`` each label's angle to the aligned truth, radians.
+      threshold: a label beyond it is a miss.
+      worst: the share of trajectories, those that fit the pixels worst, a filter drops.
+      chunk: trajectories rendered at a time.
+
+    Returns:
+      ``{"trajectory_mse", "rank_correlation", "share_of_misses_in_worst_fitting",
+      "worst_share"}``: each trajectory's mean pixel MSE (a list), its Spearman
+      correlation with the trajectory's mean angle, and the share of all misses in the
+      ``ceil(worst N)`` trajectories of largest MSE (``nan`` without misses).
+    """
+    count, num_frames, size = frames.shape[0], frames.shape[1], frames.shape[2]
+    render = jax.jit(lambda r: splats.render_many(body, r, camera, size))
+    mse = np.empty(count)
+    for begin in range(0, count, chunk):
+        block = slice(begin, min(begin + chunk, count))
+        drawn = np.asarray(render(jnp.asarray(rotations[block].reshape(-1, 3, 3), jnp.float32)))
+        observed = np.asarray(frames[block], np.float32).reshape(drawn.shape) / 255.0
+        mse[block] = np.mean((drawn - observed) ** 2, axis=(1, 2, 3)).reshape(-1, num_frames).mean(axis=1)
+    misses = np.asarray(angles) > threshold
+    dropped = np.argsort(mse, kind="stable")[count - int(np.ceil(worst * count)) :]
+    share = float(misses[dropped].sum() / misses.sum()) if misses.any() else float("nan")
+    return {
+        "trajectory_mse": mse.tolist(),
+        "rank_correlation": rank_correlation(mse, np.asarray(angles).mean(axis=1)),
+        "share_of_misses_in_worst_fitting": share,
+        "worst_share": worst,
+    }
+
+
+def stage_report(workdir: pathlib.Path, *, photometric: bool = False) -> dict:
+    """``{stage: figures}`` for every stage cache present in ``workdir/pose_init``.
+
+    With ``photometric``, the label stage's figures gain `photometric_check`'s under
+    ``"photometric"`` (the refined body rendered at every label).
+    """
     config_path = workdir / "config.json"
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path} not found: is {workdir} a workdir written by experiments.run?")
@@ -80,6 +150,14 @@ def stage_report(workdir: pathlib.Path) -> dict:
         }
         if fitted is not None:
             figures["inertia"] = alignment.compare_inertia(fitted, np.linalg.inv(dataset.inverse_inertia), fit.body)
+        refined = workdir / "pose_init" / "refine.npz"
+        if photometric and stage == "label" and refined.is_file():
+            with np.load(refined) as stored:
+                body = splats.SplatBody(*(np.asarray(stored[f"body_{name}"]) for name in splats.SplatBody._fields))
+            figures["photometric"] = photometric_check(
+                dataset.images[train[: len(rotations)]], rotations, body, splats.Camera.from_metadata(dataset.metadata),
+                fit.angles_rad.reshape(rotations.shape[:2]),
+            )  # fmt: skip
         report[stage] = figures
     return report
 
@@ -87,7 +165,7 @@ def stage_report(workdir: pathlib.Path) -> dict:
 def main(argv):
     del argv
     try:
-        report = stage_report(pathlib.Path(_WORKDIR.value))
+        report = stage_report(pathlib.Path(_WORKDIR.value), photometric=_PHOTOMETRIC.value)
     except (FileNotFoundError, ValueError) as error:
         raise app.UsageError(str(error)) from None
     for stage, figures in report.items():
@@ -106,6 +184,14 @@ def main(argv):
             truth = ", ".join(f"{m:.3f}" for m in figures["inertia"]["true_normalised_moments"])
             angles = ", ".join(f"{a:.1f}" for a in figures["inertia"]["axis_angles_deg"])
             line += f"; J moments {moments} (truth {truth}), axes {angles} deg"
+        if "photometric" in figures:
+            check = figures["photometric"]
+            line += (
+                f"; the body at the labels: trajectory pixel MSE x1e3 median "
+                f"{1e3 * np.median(check['trajectory_mse']):.2f}, rank correlation with the angle "
+                f"{check['rank_correlation']:.2f}, misses in the worst-fitting {100 * check['worst_share']:.0f} % "
+                f"{100 * check['share_of_misses_in_worst_fitting']:.0f} %"
+            )
         print(line)
 
 
