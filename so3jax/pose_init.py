@@ -12,7 +12,8 @@ rotation, momentum or inertia is read):
    through those poses, then **refine** (`so3jax.pose_search.refine_trajectories`): the
    rollouts' parameters, ``J`` and the body together against the pixels;
 3. **label**: the other training trajectories' poses from the refined body (E-step and
-   a trajectory fit with ``J`` held);
+   a trajectory fit with ``J`` held, or, with ``label_fit_inertia``, ``J`` fitted afresh
+   to all of them, which then becomes the model's);
 4. **amortise**: the paper's encoder regressed onto the fitted rotations (with the
    camera-roll augmentation of `so3jax.augment`), and the decoder trained to draw each
    frame from its fitted rotation; then, for ``amortise_encoder_steps``, the encoder's
@@ -52,6 +53,9 @@ class PoseInitSpec:
       fit: the trajectory fit's settings.
       search_trajectories: training trajectories the EM and the refinement use.
       label_trajectories: training trajectories labelled for the encoder (0: all).
+      label_fit_inertia: fit ``J`` afresh to every labelled trajectory's grid path,
+        starting from the refinement's (else it is held there); the labels and the
+        model's ``J`` are then that fit's.
       refine_steps: Adam steps of the photometric refinement.
       refine_batch: frames a refinement step.
       refine_learning_rate: Adam's step size on the rollouts' parameters and ``J``.
@@ -69,6 +73,7 @@ class PoseInitSpec:
     fit: trajectory_fit.FitSpec = trajectory_fit.FitSpec()
     search_trajectories: int = 10
     label_trajectories: int = 0
+    label_fit_inertia: bool = False
     refine_steps: int = 600
     refine_batch: int = 96
     refine_learning_rate: float = 3e-3
@@ -123,6 +128,8 @@ def stage_settings(spec: PoseInitSpec, train_images: np.ndarray, *, encoder_cont
         "refine_body_learning_rate": spec.refine_body_learning_rate,
     }  # fmt: skip
     label = {**refine, "label_trajectories": spec.label_trajectories}
+    if spec.label_fit_inertia:  # recorded only when set, so older caches still match
+        label["label_fit_inertia"] = True
     amortise = {
         **label, "amortise_steps": spec.amortise_steps, "amortise_batch": spec.amortise_batch,
         "amortise_learning_rate": spec.amortise_learning_rate, "roll_augmentation": spec.roll_augmentation,
@@ -510,7 +517,7 @@ def run_pose_init(
     if labelled is None:
         tick = time.perf_counter()
         count = num_train if spec.label_trajectories <= 0 else min(spec.label_trajectories, num_train)
-        rotations = [refined["rotations"]]
+        rotations, labelled = [refined["rotations"]], {"count": np.asarray(count)}
         if count > searched:
             search = pose_search.PoseSearch(spec.search, camera, train_images.shape[2])
             grid_rotations, templates = [], search.templates(body)
@@ -520,13 +527,22 @@ def run_pose_init(
                 indices = search.assign(body, block, templates=templates)
                 grid_rotations.append(search.grid.rotations[np.asarray(indices)])
             observed = np.concatenate(grid_rotations).astype(np.float32)
-            held = dataclasses.replace(spec.fit, fit_inertia=False)
+            # J held at the refinement's, or fitted afresh from it (one start) to every path.
+            fit_spec = dataclasses.replace(spec.fit, fit_inertia=spec.label_fit_inertia, inertia_starts=1)
             start = trajectory_fit.initial_params(observed, fitted_inertia)
-            rotations.append(trajectory_fit.fit_trajectories(observed, held, params=start).rotations)
-        labelled = {"rotations": np.concatenate(rotations).astype(np.float32), "count": np.asarray(count)}
+            fit = trajectory_fit.fit_trajectories(observed, fit_spec, params=start)
+            rotations.append(fit.rotations)
+            if spec.label_fit_inertia:
+                labelled["inertia"] = fit.inertia
+        labelled["rotations"] = np.concatenate(rotations).astype(np.float32)
         _save_arrays(cache_dir / "label.npz", **labelled)
-        finish("label", time.perf_counter() - tick, trajectories=int(count))
+        figures = (
+            {"normalised_moments": np.linalg.eigvalsh(labelled["inertia"]).tolist()} if "inertia" in labelled else {}
+        )
+        finish("label", time.perf_counter() - tick, trajectories=int(count), **figures)
     count = int(labelled["count"])
+    if "inertia" in labelled:  # the label stage's own fit of J
+        fitted_inertia = physical_inertia(labelled["inertia"])
 
     amortised_path = cache_dir / "amortised.msgpack"
     amortised = cached("amortise", lambda: amortised_path.read_bytes() if amortised_path.is_file() else None)

@@ -241,7 +241,8 @@ def pose_init_spec_from_config(config: ml_collections.ConfigDict) -> pose_init.P
     )  # fmt: skip
     return pose_init.PoseInitSpec(
         search=search, fit=trajectory_fit.FitSpec(), search_trajectories=int(fields.search_trajectories),
-        label_trajectories=int(fields.label_trajectories), refine_steps=int(fields.refine_steps),
+        label_trajectories=int(fields.label_trajectories), label_fit_inertia=bool(fields.label_fit_inertia),
+        refine_steps=int(fields.refine_steps),
         amortise_steps=int(fields.amortise_steps), amortise_batch=int(fields.amortise_batch),
         amortise_encoder_steps=int(fields.amortise_encoder_steps),
         roll_augmentation=bool(fields.roll_augmentation),

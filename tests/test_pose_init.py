@@ -304,3 +304,39 @@ def test_an_amortisation_of_no_steps_leaves_the_variables_and_reports_no_angle()
                                           show_progress=False)  # fmt: skip
     assert all(jax.tree.leaves(jax.tree.map(np.array_equal, jax.device_get(trained), jax.device_get(variables))))
     assert np.isnan(figures["rotation_loss_rad"]) and "reconstruction_mse" not in figures
+
+
+def test_label_fit_inertia_is_recorded_only_when_set_and_recomputes_the_label_stage_on():
+    images = np.zeros((3, 4, 8, 8, 3), np.uint8)
+    base = pose_init.stage_settings(pose_init.PoseInitSpec(), images)
+    assert "label_fit_inertia" not in base["label"]  # caches made before the option still match
+    fitted = pose_init.stage_settings(pose_init.PoseInitSpec(label_fit_inertia=True), images)
+    assert pose_init._changed_fields(base["label"], fitted["label"]) == ["label_fit_inertia"]
+    assert fitted["refine"] == base["refine"]
+    assert pose_init._changed_fields(base["amortise"], fitted["amortise"]) == ["label_fit_inertia"]
+
+
+def test_a_label_stage_that_fits_j_gives_the_model_its_j(pose_first_run, tmp_path, monkeypatch):
+    config, first, _ = pose_first_run
+    config = config.copy_and_resolve_references()
+    second = tmp_path / "second"
+    second.joinpath(train.POSE_INIT_DIR).mkdir(parents=True)
+    for name in ("search.npz", "refine.npz", "report.json"):
+        shutil.copy(first / train.POSE_INIT_DIR / name, second / train.POSE_INIT_DIR / name)
+    with config.unlocked():
+        config.pose_init.label_fit_inertia = True
+        config.training.num_steps = 1
+    monkeypatch.setattr(pose_search, "discover_poses", lambda *a, **k: pytest.fail("the search ran again"))
+    train.train_and_evaluate(config, second)
+    cache = second / train.POSE_INIT_DIR
+    report = json.loads((cache / "report.json").read_text())
+    assert report["label"]["settings"]["label_fit_inertia"] is True
+    with np.load(cache / "label.npz") as labels, np.load(cache / "refine.npz") as refined:
+        label_inertia, refine_inertia = labels["inertia"], refined["inertia"]
+        assert labels["rotations"].shape == (7, 12, 3, 3)
+    np.testing.assert_allclose(np.linalg.eigvalsh(label_inertia), report["label"]["normalised_moments"], atol=1e-12)
+    assert np.isclose(np.trace(label_inertia), 1.0)
+    assert np.abs(label_inertia - refine_inertia).max() > 1e-6  # fitted afresh, not held
+    stored = flax.serialization.msgpack_restore((cache / "amortised.msgpack").read_bytes())
+    start = np.asarray(inertia.spd_from_params(stored["params"]["inertia"]))
+    np.testing.assert_allclose(start, pose_init.physical_inertia(label_inertia), atol=1e-5)

@@ -111,6 +111,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.pose_init.enabled = False
     config.pose_init.search_trajectories = 10  # training trajectories of the EM
     config.pose_init.label_trajectories = 0  # trajectories labelled for the encoder (0: all)
+    # Fit J afresh to every labelled trajectory's grid path (else held at the refinement's,
+    # which ten trajectories fit); the model's J is then that fit's.
+    config.pose_init.label_fit_inertia = False
     config.pose_init.grid_size = 4608  # super-Fibonacci SO(3) grid (0.13 rad to the nearest point)
     config.pose_init.num_neighbours = 32  # transitions a grid point allows in the Viterbi path
     config.pose_init.num_splats = 128
