@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from so3jax import alignment, data, splats, windows
+from so3jax import alignment, data, pose_init, splats, windows
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A pose-first run directory.", required=True)
 _PHOTOMETRIC = flags.DEFINE_bool(
@@ -153,7 +153,7 @@ def stage_report(workdir: pathlib.Path, *, photometric: bool = False) -> dict:
         refined = workdir / "pose_init" / "refine.npz"
         if photometric and stage == "label" and refined.is_file():
             with np.load(refined) as stored:
-                body = splats.SplatBody(*(np.asarray(stored[f"body_{name}"]) for name in splats.SplatBody._fields))
+                body = pose_init.body_from_arrays(stored)
             figures["photometric"] = photometric_check(
                 dataset.images[train[: len(rotations)]], rotations, body, splats.Camera.from_metadata(dataset.metadata),
                 fit.angles_rad.reshape(rotations.shape[:2]),

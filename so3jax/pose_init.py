@@ -102,7 +102,8 @@ def _body_arrays(body: splats.SplatBody, prefix: str = "body_") -> dict:
     return {prefix + name: np.asarray(value) for name, value in body._asdict().items()}
 
 
-def _body_from(arrays: dict, prefix: str = "body_") -> splats.SplatBody:
+def body_from_arrays(arrays, prefix: str = "body_") -> splats.SplatBody:
+    """The splat body a stage cache holds (``search.npz``, ``refine.npz``: ``body_<field>`` arrays)."""
     return splats.SplatBody(*(jnp.asarray(arrays[prefix + name]) for name in splats.SplatBody._fields))
 
 
@@ -365,8 +366,9 @@ def amortise(
     ``spec.amortise_encoder_steps`` more (at about 1.6 times the steps a second: the
     decoder is most of a step's cost), its decay spanning both phases, the decoder's
     the first; the fine-tuning trains the decoder further. With
-    ``spec.roll_augmentation`` the encoder's frames (and targets) are rolled by a random angle (`so3jax.augment`); the decoder always learns unrolled frames,
-    since a bilinear roll is a render only to about 1e-3 of pixel MSE. The step is
+    ``spec.roll_augmentation`` the encoder's frames (and targets) are rolled by a random
+    angle (`so3jax.augment`); the decoder always learns unrolled frames, since a bilinear
+    roll is a render only to about 1e-3 of pixel MSE. The step is
     `make_amortise_step`'s (``step``, then ``encoder_step``); step ``i`` of either phase
     draws its batch with ``fold_in(key, i)``.
 
@@ -498,7 +500,7 @@ def run_pose_init(
         tick = time.perf_counter()
         fit = trajectory_fit.fit_trajectories(stage["rotations"], spec.fit, show_progress=show_progress)
         result = pose_search.refine_trajectories(
-            _body_from(stage), fit.params, stage["rotations"][:, 0], frames, camera,
+            body_from_arrays(stage), fit.params, stage["rotations"][:, 0], frames, camera,
             steps=spec.refine_steps, batch=spec.refine_batch, learning_rate=spec.refine_learning_rate,
             body_learning_rate=spec.refine_body_learning_rate, key=refine_key, show_progress=show_progress,
         )  # fmt: skip
@@ -511,7 +513,7 @@ def run_pose_init(
             "refine", time.perf_counter() - tick, pose_fit_median_rad=float(np.median(fit.residual_rad)),
             fit_mse=float(result.fit_mse), normalised_moments=np.linalg.eigvalsh(result.inertia).tolist(),
         )  # fmt: skip
-    body, fitted_inertia = _body_from(refined), physical_inertia(refined["inertia"])
+    body, fitted_inertia = body_from_arrays(refined), physical_inertia(refined["inertia"])
 
     labelled = cached("label", lambda: _load_arrays(cache_dir / "label.npz"))
     if labelled is None:

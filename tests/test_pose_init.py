@@ -306,7 +306,7 @@ def test_an_amortisation_of_no_steps_leaves_the_variables_and_reports_no_angle()
     assert np.isnan(figures["rotation_loss_rad"]) and "reconstruction_mse" not in figures
 
 
-def test_label_fit_inertia_is_recorded_only_when_set_and_recomputes_the_label_stage_on():
+def test_label_fit_inertia_is_recorded_only_when_set_and_changes_the_label_stage_and_the_next():
     images = np.zeros((3, 4, 8, 8, 3), np.uint8)
     base = pose_init.stage_settings(pose_init.PoseInitSpec(), images)
     assert "label_fit_inertia" not in base["label"]  # caches made before the option still match
