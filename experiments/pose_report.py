@@ -29,7 +29,7 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "A pose-first run directory.", r
 _PHOTOMETRIC = flags.DEFINE_bool(
     "photometric", False, "also render the refined body at the labels and score the pixels as a filter of them"
 )
-STAGES = ("search", "refine", "label")
+STAGES = ("search", "refine", "label", "relabel")
 
 
 def concentration(angles: np.ndarray, *, threshold: float = 0.2, worst: float = 0.1) -> dict:

@@ -17,7 +17,13 @@ rotation, momentum or inertia is read):
 4. **amortise**: the paper's encoder regressed onto the fitted rotations (with the
    camera-roll augmentation of `so3jax.augment`), and the decoder trained to draw each
    frame from its fitted rotation; then, for ``amortise_encoder_steps``, the encoder's
-   regression alone.
+   regression alone;
+5. **relabel** (``relabel_rounds``, off by default): the amortised encoder encodes every
+   labelled trajectory, a rigid-body rollout is fitted through its encodings (``J`` held,
+   or fitted with ``label_fit_inertia``), and the encoder regresses alone onto those
+   rollouts for ``relabel_encoder_steps``. The encoder, trained on all the trajectories
+   at once, does not share one trajectory's grid-path errors, and the fit smooths its own
+   jumps at views one image cannot tell (`relabel`).
 
 The result is a set of model variables (encoder, decoder, ``J``) in the splat body's
 frame; `so3jax.train` then fine-tunes them with the paper's five losses. Every stage's
@@ -41,7 +47,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from so3jax import atomic, augment, inertia, model, pose_search, splats, trajectory_fit
+from so3jax import atomic, augment, inertia, model, pose_search, so3, splats, trajectory_fit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +73,11 @@ class PoseInitSpec:
       amortise_learning_rate: Adam's peak step size (cosine decay to 1 % of it).
       roll_augmentation: roll each frame the encoder learns (and its target) by a random
         angle.
+      relabel_rounds: rounds of the relabel stage (0: none).
+      relabel_encoder_steps: the encoder's regression steps on each round's labels.
+      relabel_learning_rate: Adam's peak step size of each round (cosine decay to 1 % of
+        it): a restart below the amortisation's peak, from an encoder already near its
+        new targets.
     """
 
     search: pose_search.SearchSpec = pose_search.SearchSpec()
@@ -83,6 +94,9 @@ class PoseInitSpec:
     amortise_batch: int = 64
     amortise_learning_rate: float = 1e-3
     roll_augmentation: bool = False
+    relabel_rounds: int = 0
+    relabel_encoder_steps: int = 12000
+    relabel_learning_rate: float = 3e-4
 
 
 def _save_arrays(path: pathlib.Path, **arrays) -> None:
@@ -140,7 +154,11 @@ def stage_settings(spec: PoseInitSpec, train_images: np.ndarray, *, encoder_cont
         amortise["amortise_encoder_steps"] = spec.amortise_encoder_steps
     if encoder_context != 1:
         amortise["encoder_context"] = encoder_context
-    settings = {"search": search, "refine": refine, "label": label, "amortise": amortise}
+    relabel = {
+        **amortise, "relabel_rounds": spec.relabel_rounds, "relabel_encoder_steps": spec.relabel_encoder_steps,
+        "relabel_learning_rate": spec.relabel_learning_rate,
+    }  # fmt: skip
+    settings = {"search": search, "refine": refine, "label": label, "amortise": amortise, "relabel": relabel}
     return json.loads(json.dumps(settings))  # tuples as lists, as read back from report.json
 
 
@@ -419,6 +437,110 @@ def _tail_mean(history: list[tuple[int, float]], end: int) -> float:
     return float(np.mean(tail)) if tail else float("nan")
 
 
+def encode_trajectories(
+    model_spec: model.ModelSpec, variables: model.Variables, frames: np.ndarray, *, chunk: int = 8
+) -> np.ndarray:
+    """The encoder's rotation of every frame that has its context, trajectory by trajectory.
+
+    Args:
+      model_spec: the model's spec (its ``encoder_context``).
+      variables: model variables (the encoder's statistics in inference mode).
+      frames: ``(N, T, H, W, 3)`` uint8 trajectories.
+      chunk: trajectories an encoder call.
+
+    Returns:
+      ``(N, T - c, 3, 3)`` float32 rotations of frames ``c .. T - 1``, ``c =
+      model_spec.context_frames`` (`so3jax.model.encode_sequence`).
+    """
+
+    @jax.jit
+    def encode(variables, block):
+        return model.encode_sequence(model_spec, variables, block.astype(jnp.float32) / 255.0)[0]
+
+    return np.concatenate(
+        [
+            np.asarray(encode(variables, jnp.asarray(frames[begin : begin + chunk])))
+            for begin in range(0, len(frames), chunk)
+        ]
+    ).astype(np.float32)
+
+
+def relabel(
+    spec: PoseInitSpec,
+    model_spec: model.ModelSpec,
+    variables: model.Variables,
+    frames: np.ndarray,
+    labels: np.ndarray,
+    inertia_matrix: np.ndarray,
+    *,
+    kept: int = 0,
+    key: jax.Array,
+    show_progress: bool = True,
+) -> tuple[model.Variables, np.ndarray, np.ndarray, dict]:
+    """Rounds of self-training: the encoder's own rigid-body fits become its labels.
+
+    Each of ``spec.relabel_rounds`` rounds encodes every trajectory (`encode_trajectories`;
+    the ``c`` frames before the encoder's context keep their labels), fits a rigid-body
+    rollout through each with `so3jax.trajectory_fit` (a Cauchy loss, ``J`` held at
+    ``inertia_matrix``, or fitted from it with ``spec.label_fit_inertia``), and regresses
+    the encoder alone onto those rollouts for ``spec.relabel_encoder_steps`` (`amortise`
+    with no joint phase, peak ``spec.relabel_learning_rate``; round ``r``'s batches from
+    ``fold_in(key, r)``). The encoder learns from every trajectory at once, so a
+    trajectory whose grid path went astray in places is encoded from what the others
+    taught it; the fit through its encodings smooths the encoder's own jumps where one
+    frame cannot tell the pose. The decoder is left as it is.
+
+    Args:
+      spec: sizes (``relabel_*``, ``fit``, ``label_fit_inertia``, ``amortise_batch``).
+      model_spec: the model's spec.
+      variables: the amortised model variables.
+      frames: ``(N, T, H, W, 3)`` uint8 labelled trajectories.
+      labels: ``(N, T, 3, 3)`` their current labels.
+      inertia_matrix: ``(3, 3)`` the ``J`` the fits hold (or start from).
+      kept: the first ``kept`` trajectories keep their labels (the searched ones, which
+        the photometric refinement fitted better) but are still learnt from.
+      key: PRNG key of the batches.
+      show_progress: progress bars.
+
+    Returns:
+      ``(variables, labels, J, figures)``: the variables after the last round (``J``
+      written into them when fitted), its labels, the ``J`` they obey, and
+      ``{"rounds": [...]}``, each round's ``{"fit_median_rad", "label_change_median_rad",
+      "rotation_loss_rad"}``: the median angle of the encodings to their fit, of the new
+      labels to the old, and the regression's mean angle over its last 100 steps.
+    """
+    labels = np.asarray(labels, np.float32)
+    inertia_matrix = np.asarray(inertia_matrix, np.float64)
+    context = model_spec.context_frames
+    phase = dataclasses.replace(
+        spec, amortise_steps=0, amortise_encoder_steps=spec.relabel_encoder_steps,
+        amortise_learning_rate=spec.relabel_learning_rate,
+    )  # fmt: skip
+    fit_spec = dataclasses.replace(spec.fit, fit_inertia=spec.label_fit_inertia, inertia_starts=1)
+    rounds = []
+    for index in range(spec.relabel_rounds):
+        observed = labels.copy()
+        observed[kept:, context:] = encode_trajectories(model_spec, variables, frames[kept:])
+        start = trajectory_fit.initial_params(observed[kept:], inertia_matrix)
+        fit = trajectory_fit.fit_trajectories(observed[kept:], fit_spec, params=start, show_progress=show_progress)
+        change = np.swapaxes(fit.rotations, -1, -2) @ labels[kept:]
+        labels = np.concatenate([labels[:kept], fit.rotations]).astype(np.float32)
+        if spec.label_fit_inertia:
+            inertia_matrix = physical_inertia(fit.inertia)
+            variables = {**variables, "params": {**variables["params"],
+                         "inertia": inertia.params_from_spd(jnp.asarray(inertia_matrix, jnp.float32))}}  # fmt: skip
+        variables, figures = amortise(
+            phase, model_spec, variables, frames, labels, key=jax.random.fold_in(key, index),
+            show_progress=show_progress,
+        )  # fmt: skip
+        rounds.append({
+            "fit_median_rad": float(np.median(fit.residual_rad[:, context:])),
+            "label_change_median_rad": float(np.median(np.asarray(so3.rotation_angle(jnp.asarray(change))))),
+            "rotation_loss_rad": figures["rotation_loss_rad"],
+        })  # fmt: skip
+    return variables, labels, inertia_matrix, {"rounds": rounds}
+
+
 def run_pose_init(
     spec: PoseInitSpec,
     model_spec: model.ModelSpec,
@@ -431,7 +553,7 @@ def run_pose_init(
     show_progress: bool = True,
     log: Callable[[str], None] = print,
 ) -> tuple[model.Variables, dict]:
-    """Stages 1-4 of the module docstring, each cached in ``cache_dir``.
+    """Stages 1-5 of the module docstring, each cached in ``cache_dir``.
 
     ``report.json`` records the settings each cached stage was made with
     (`stage_settings`); a stage whose settings differ from ``spec``'s (or from the
@@ -568,4 +690,21 @@ def run_pose_init(
         atomic.write_bytes(amortised_path, flax.serialization.to_bytes(variables))
         drawn = labelled_frames.shape[0] * (labelled_frames.shape[1] - model_spec.context_frames)
         finish("amortise", time.perf_counter() - tick, frames=int(drawn), **figures)
+    if spec.relabel_rounds <= 0:
+        return variables, report
+
+    relabelled_path = cache_dir / "relabelled.msgpack"
+    relabelled = cached("relabel", lambda: relabelled_path.read_bytes() if relabelled_path.is_file() else None)
+    if relabelled is not None:
+        return flax.serialization.from_bytes(variables, relabelled), report
+    tick = time.perf_counter()
+    variables, rotations, relabel_inertia, figures = relabel(
+        spec, model_spec, variables, np.asarray(train_images[:count]), labelled["rotations"], fitted_inertia,
+        kept=min(searched, count), key=jax.random.fold_in(key, 3), show_progress=show_progress,
+    )  # fmt: skip
+    variables = jax.tree.map(np.asarray, variables)
+    # The labels first, the variables last: a cache is whole when its variables exist.
+    _save_arrays(cache_dir / "relabel.npz", rotations=rotations, inertia=relabel_inertia, count=np.asarray(count))
+    atomic.write_bytes(relabelled_path, flax.serialization.to_bytes(variables))
+    finish("relabel", time.perf_counter() - tick, **figures)
     return variables, report

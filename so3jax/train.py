@@ -179,9 +179,12 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             if not int(config.pose_init[field]) > 0:
                 raise ValueError(f"config.pose_init.{field} must be positive, got {config.pose_init[field]!r}")
         for field in ("label_trajectories", "refine_steps", "amortise_steps", "amortise_encoder_steps",
-                      "search_restart_rounds"):  # fmt: skip
+                      "search_restart_rounds", "relabel_rounds", "relabel_encoder_steps"):  # fmt: skip
             if not int(config.pose_init[field]) >= 0:
                 raise ValueError(f"config.pose_init.{field} must be non-negative, got {config.pose_init[field]!r}")
+        rate = config.pose_init.relabel_learning_rate
+        if not (np.isfinite(rate) and rate > 0):
+            raise ValueError(f"config.pose_init.relabel_learning_rate must be finite and positive, got {rate!r}")
         if not config.pose_init.num_neighbours <= config.pose_init.grid_size:
             raise ValueError("config.pose_init.num_neighbours must not exceed config.pose_init.grid_size")
         if not (np.isfinite(config.pose_init.smoothness_weight) and config.pose_init.smoothness_weight >= 0):
@@ -245,7 +248,9 @@ def pose_init_spec_from_config(config: ml_collections.ConfigDict) -> pose_init.P
         refine_steps=int(fields.refine_steps),
         amortise_steps=int(fields.amortise_steps), amortise_batch=int(fields.amortise_batch),
         amortise_encoder_steps=int(fields.amortise_encoder_steps),
-        roll_augmentation=bool(fields.roll_augmentation),
+        roll_augmentation=bool(fields.roll_augmentation), relabel_rounds=int(fields.relabel_rounds),
+        relabel_encoder_steps=int(fields.relabel_encoder_steps),
+        relabel_learning_rate=float(fields.relabel_learning_rate),
     )  # fmt: skip
 
 

@@ -236,7 +236,7 @@ def fit_trajectories(
 
     run = jax.jit(jax.vmap(run_one, in_axes=(0, None)))
     for window in tqdm(windows, desc="trajectory fit", unit="stage", disable=not show_progress):
-        stacked = run(stacked, jnp.asarray(window))
+        stacked = jax.block_until_ready(run(stacked, jnp.asarray(window)))  # so the bar shows the work
     start_losses = np.asarray(jax.jit(jax.vmap(lambda p: loss(p, num_frames)))(stacked))
     best = int(np.nanargmin(start_losses))
     params = jax.tree.map(lambda leaf: leaf[best], stacked)

@@ -1,5 +1,6 @@
 """so3jax.pose_init: the physical projection of J, and a pose-first run end to end with its caches."""
 
+import dataclasses
 import json
 import logging
 import shutil
@@ -12,7 +13,7 @@ import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 from experiments.configs import test as test_config
-from so3jax import inertia, model, pose_init, pose_search, train
+from so3jax import inertia, model, pose_init, pose_search, train, trajectory_fit
 
 TINY_POSE_INIT = dict(
     enabled=True, search_trajectories=2, grid_size=256, num_neighbours=8, num_splats=16, search_rounds=2,
@@ -340,3 +341,102 @@ def test_a_label_stage_that_fits_j_gives_the_model_its_j(pose_first_run, tmp_pat
     stored = flax.serialization.msgpack_restore((cache / "amortised.msgpack").read_bytes())
     start = np.asarray(inertia.spd_from_params(stored["params"]["inertia"]))
     np.testing.assert_allclose(start, pose_init.physical_inertia(label_inertia), atol=1e-5)
+
+
+def test_encode_trajectories_encodes_each_frame_with_the_frames_before_it():
+    model_spec = model.ModelSpec(encoder_context=3)
+    variables = jax.jit(lambda key: model.init_variables(model_spec, key=key))(jax.random.key(0))
+    frames = np.random.default_rng(0).integers(0, 256, (3, 5, 28, 28, 3), dtype=np.uint8)
+    encoded = pose_init.encode_trajectories(model_spec, variables, frames, chunk=2)
+    assert encoded.shape == (3, 3, 3, 3)
+    for trajectory in range(3):
+        for frame in range(2, 5):  # the stack written out: frames t-2, t-1, t on the channels
+            stack = np.concatenate([frames[trajectory, t] for t in (frame - 2, frame - 1, frame)], -1) / 255.0
+            expected, _ = model.encode(model_spec, variables, jnp.asarray(stack[None], jnp.float32))
+            np.testing.assert_allclose(encoded[trajectory, frame - 2], np.asarray(expected[0]), atol=1e-5)
+
+
+def test_relabel_fits_rollouts_through_the_encodings_and_keeps_the_searched_labels():
+    model_spec = model.ModelSpec(encoder_context=2)
+    variables = jax.jit(lambda key: model.init_variables(model_spec, key=key))(jax.random.key(0))
+    frames = np.random.default_rng(1).integers(0, 256, (3, 6, 28, 28, 3), dtype=np.uint8)
+    labels = ScipyRotation.random(18, random_state=2).as_matrix().astype(np.float32).reshape(3, 6, 3, 3)
+    held = np.diag([0.25, 0.35, 0.4])
+    spec = pose_init.PoseInitSpec(relabel_rounds=1, relabel_encoder_steps=0, amortise_batch=4)
+    trained, relabelled, used, figures = pose_init.relabel(
+        spec, model_spec, variables, frames, labels, held, kept=1, key=jax.random.key(0), show_progress=False
+    )
+    np.testing.assert_array_equal(relabelled[0], labels[0])  # a searched trajectory keeps its label
+    np.testing.assert_array_equal(used, held)  # J held
+    # The reference: the same fit through the encodings, with the frame before the context labelled.
+    observed = labels[1:].copy()
+    observed[:, 1:] = pose_init.encode_trajectories(model_spec, variables, frames[1:])
+    fit_spec = dataclasses.replace(spec.fit, fit_inertia=False, inertia_starts=1)
+    fit = trajectory_fit.fit_trajectories(observed, fit_spec, params=trajectory_fit.initial_params(observed, held))
+    np.testing.assert_allclose(relabelled[1:], fit.rotations, atol=1e-6)
+    # Each new label is a rigid-body rollout with the held J: a rotation obeying Euler's equations.
+    np.testing.assert_allclose(np.swapaxes(relabelled, -1, -2) @ relabelled, np.broadcast_to(np.eye(3), labels.shape),
+                               atol=1e-5)  # fmt: skip
+    (round_figures,) = figures["rounds"]
+    angles = ScipyRotation.from_matrix(
+        (np.swapaxes(fit.rotations, -1, -2) @ labels[1:]).reshape(-1, 3, 3).astype(np.float64)
+    ).magnitude()
+    np.testing.assert_allclose(round_figures["label_change_median_rad"], np.median(angles), atol=1e-4)
+    np.testing.assert_allclose(round_figures["fit_median_rad"], np.median(fit.residual_rad[:, 1:]), atol=1e-6)
+    # No regression steps: the variables are as they were.
+    assert all(jax.tree.leaves(jax.tree.map(np.array_equal, jax.device_get(trained), jax.device_get(variables))))
+
+
+def test_the_relabel_stage_trains_the_encoder_alone_on_its_labels_and_is_cached(pose_first_run, tmp_path, monkeypatch):
+    config, first, _ = pose_first_run
+    config = config.copy_and_resolve_references()
+    second = tmp_path / "second"
+    second.joinpath(train.POSE_INIT_DIR).mkdir(parents=True)
+    for name in ("search.npz", "refine.npz", "label.npz", "amortised.msgpack", "report.json"):
+        shutil.copy(first / train.POSE_INIT_DIR / name, second / train.POSE_INIT_DIR / name)
+    with config.unlocked():
+        config.pose_init.relabel_rounds = 1
+        config.pose_init.relabel_encoder_steps = 2
+        config.training.num_steps = 1
+    monkeypatch.setattr(pose_search, "discover_poses", lambda *a, **k: pytest.fail("the search ran again"))
+    train.train_and_evaluate(config, second)
+    cache = second / train.POSE_INIT_DIR
+    report = json.loads((cache / "report.json").read_text())
+    assert report["relabel"]["settings"]["relabel_rounds"] == 1
+    assert len(report["relabel"]["rounds"]) == 1
+    with np.load(cache / "label.npz") as labels, np.load(cache / "relabel.npz") as relabelled:
+        old, new = labels["rotations"], relabelled["rotations"]
+    assert new.shape == old.shape == (7, 12, 3, 3)
+    np.testing.assert_array_equal(new[:2], old[:2])  # the two searched trajectories keep their refined labels
+    assert np.abs(new[2:] - old[2:]).max() > 1e-3
+    amortised = flax.serialization.msgpack_restore((cache / "amortised.msgpack").read_bytes())
+    stored = flax.serialization.msgpack_restore((cache / "relabelled.msgpack").read_bytes())
+    for name, should_move in (("encoder", True), ("decoder", False)):
+        moved = max(jax.tree.leaves(jax.tree.map(lambda a, b: np.abs(np.asarray(a) - np.asarray(b)).max(),
+                                                 stored["params"][name], amortised["params"][name])))  # fmt: skip
+        assert (moved > 0) == should_move, name
+    # The stage's own settings change its record alone; the amortisation's cache still matches.
+    images = np.zeros((3, 4, 8, 8, 3), np.uint8)
+    spec = train.pose_init_spec_from_config(config)
+    longer = pose_init.stage_settings(dataclasses.replace(spec, relabel_encoder_steps=3), images)
+    base = pose_init.stage_settings(spec, images)
+    assert pose_init._changed_fields(base["relabel"], longer["relabel"]) == ["relabel_encoder_steps"]
+    assert base["amortise"] == longer["amortise"]
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("relabel_rounds", -1, "config.pose_init.relabel_rounds must be non-negative, got -1"),
+        ("relabel_encoder_steps", -2, "config.pose_init.relabel_encoder_steps must be non-negative, got -2"),
+        ("relabel_learning_rate", 0.0, "config.pose_init.relabel_learning_rate must be finite and positive, got 0.0"),
+    ],
+)
+def test_bad_relabel_settings_are_named_before_work_starts(tiny_dataset, field, value, message):
+    config = test_config.get_config()
+    with config.unlocked():
+        config.dataset.path = str(tiny_dataset)
+        config.pose_init.update(TINY_POSE_INIT)
+        config.pose_init[field] = value
+    with pytest.raises(ValueError, match=message):
+        train.validate_config(config)

@@ -128,6 +128,12 @@ def get_config() -> ml_collections.ConfigDict:
     config.pose_init.amortise_encoder_steps = 0  # then steps of the encoder alone (cheaper)
     config.pose_init.amortise_batch = 64
     config.pose_init.roll_augmentation = False  # camera-roll augmentation of the encoder's frames
+    # Rounds of self-training after the amortisation: the encoder encodes every labelled
+    # trajectory, a rigid-body rollout is fitted through the encodings, and the encoder
+    # regresses alone onto those rollouts (so3jax.pose_init.relabel).
+    config.pose_init.relabel_rounds = 0
+    config.pose_init.relabel_encoder_steps = 12000
+    config.pose_init.relabel_learning_rate = 3e-4
     # Keep the stages' J through the fine-tuning (the paper's losses moved it away from the
     # truth: BUILD_NOTES.md, "Learning: pose discovery").
     config.pose_init.hold_inertia = True
