@@ -10,8 +10,10 @@ finds every training frame's pose from pixels (a splat body by hard EM over an S
 with a Viterbi path per trajectory, then rigid-body trajectories and one J fitted through
 the poses and refined against the pixels), regresses the paper's encoder (here seeing each
 frame with the four before it) onto the poses and trains the paper's decoder from them,
-then regresses the encoder alone for as many steps again, and starts J from the fit;
-then it fine-tunes the whole model with the paper's losses. Time is measured in frames
+then regresses the encoder alone for as many steps again; then the encoder relabels every
+trajectory (a rigid-body rollout fitted through its own encodings) and regresses alone
+onto those labels; J starts from the fit; then it fine-tunes the model with the paper's
+losses. Time is measured in frames
 (so3jax.model), so J's scale, which images cannot fix, is set to unit trace. Figures and
 times on 2 CPU cores: README.md, "Results".
 """
@@ -41,6 +43,12 @@ def get_config(preset: str = "uniform_prism"):
     # floor lower on both, 30-step MSE 50.51 against 57.32 on the nu cube and 32.95 against
     # 32.55 on the prism; BUILD_NOTES.md, "The encoder's regression alone").
     config.pose_init.amortise_encoder_steps = 12000
+    # Then one round of relabelling: a rigid-body rollout fitted through the encoder's own
+    # encodings of every labelled trajectory, and 12000 more steps of the encoder alone on
+    # those. Chosen on validation (uniform prism, nu prism and nu cube: residual, fraction
+    # within 0.2 and floor lower on all three, 30-step MSE lower on two and 0.4 % higher on
+    # the nu prism; BUILD_NOTES.md, "The encoder relabels its own trajectories").
+    config.pose_init.relabel_rounds = 1
     config.optimizer.learning_rate_networks = 3e-4
     config.optimizer.learning_rate_dynamics = 3e-4
     config.optimizer.lr_warmup_steps = 100

@@ -27,6 +27,8 @@ def get_config():
     # validation trajectories and worse on the 40 test ones (BUILD_NOTES.md, "Quickstart").
     config.model.encoder_context = 1
     config.pose_init.amortise_steps = QUICKSTART_AMORTISE_STEPS
+    # pose.py's relabel round is not measured at this budget: the quickstart stays without it.
+    config.pose_init.relabel_rounds = 0
     config.training.num_steps = QUICKSTART_STEPS
     config.training.eval_every = 100
     config.training.checkpoint_every = 100
