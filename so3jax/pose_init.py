@@ -498,7 +498,8 @@ def relabel(
       labels: ``(N, T, 3, 3)`` their current labels.
       inertia_matrix: ``(3, 3)`` the ``J`` the fits hold (or start from).
       kept: the first ``kept`` trajectories keep their labels (the searched ones, which
-        the photometric refinement fitted better) but are still learnt from.
+        the photometric refinement fitted better) but are still learnt from; with none
+        left to relabel the stage does nothing.
       key: PRNG key of the batches.
       show_progress: progress bars.
 
@@ -518,6 +519,8 @@ def relabel(
     )  # fmt: skip
     fit_spec = dataclasses.replace(spec.fit, fit_inertia=spec.label_fit_inertia, inertia_starts=1)
     rounds = []
+    if kept >= len(labels):  # every trajectory was searched: nothing to relabel
+        return variables, labels, inertia_matrix, {"rounds": rounds}
     for index in range(spec.relabel_rounds):
         observed = labels.copy()
         observed[kept:, context:] = encode_trajectories(model_spec, variables, frames[kept:])

@@ -385,6 +385,13 @@ def test_relabel_fits_rollouts_through_the_encodings_and_keeps_the_searched_labe
     np.testing.assert_allclose(round_figures["fit_median_rad"], np.median(fit.residual_rad[:, 1:]), atol=1e-6)
     # No regression steps: the variables are as they were.
     assert all(jax.tree.leaves(jax.tree.map(np.array_equal, jax.device_get(trained), jax.device_get(variables))))
+    # Every trajectory searched: nothing to relabel, nothing changed.
+    same, kept_labels, _, nothing = pose_init.relabel(
+        dataclasses.replace(spec, relabel_encoder_steps=5), model_spec, variables, frames, labels, held, kept=3,
+        key=jax.random.key(0), show_progress=False,
+    )  # fmt: skip
+    np.testing.assert_array_equal(kept_labels, labels)
+    assert nothing == {"rounds": []} and same is variables
 
 
 def test_the_relabel_stage_trains_the_encoder_alone_on_its_labels_and_is_cached(pose_first_run, tmp_path, monkeypatch):
