@@ -437,6 +437,16 @@ def _tail_mean(history: list[tuple[int, float]], end: int) -> float:
     return float(np.mean(tail)) if tail else float("nan")
 
 
+def _fit_labels(
+    spec: PoseInitSpec, observed: np.ndarray, inertia_matrix: np.ndarray, *, show_progress: bool = False
+) -> trajectory_fit.TrajectoryFit:
+    """Rigid-body rollouts through ``observed`` poses, ``J`` held at ``inertia_matrix`` or,
+    with ``spec.label_fit_inertia``, fitted from it (one start): the label and relabel fits."""
+    fit_spec = dataclasses.replace(spec.fit, fit_inertia=spec.label_fit_inertia, inertia_starts=1)
+    start = trajectory_fit.initial_params(observed, inertia_matrix)
+    return trajectory_fit.fit_trajectories(observed, fit_spec, params=start, show_progress=show_progress)
+
+
 def encode_trajectories(
     model_spec: model.ModelSpec, variables: model.Variables, frames: np.ndarray, *, chunk: int = 8
 ) -> np.ndarray:
@@ -517,15 +527,13 @@ def relabel(
         spec, amortise_steps=0, amortise_encoder_steps=spec.relabel_encoder_steps,
         amortise_learning_rate=spec.relabel_learning_rate,
     )  # fmt: skip
-    fit_spec = dataclasses.replace(spec.fit, fit_inertia=spec.label_fit_inertia, inertia_starts=1)
     rounds = []
     if kept >= len(labels):  # every trajectory was searched: nothing to relabel
         return variables, labels, inertia_matrix, {"rounds": rounds}
     for index in range(spec.relabel_rounds):
         observed = labels.copy()
         observed[kept:, context:] = encode_trajectories(model_spec, variables, frames[kept:])
-        start = trajectory_fit.initial_params(observed[kept:], inertia_matrix)
-        fit = trajectory_fit.fit_trajectories(observed[kept:], fit_spec, params=start, show_progress=show_progress)
+        fit = _fit_labels(spec, observed[kept:], inertia_matrix, show_progress=show_progress)
         change = np.swapaxes(fit.rotations, -1, -2) @ labels[kept:]
         labels = np.concatenate([labels[:kept], fit.rotations]).astype(np.float32)
         if spec.label_fit_inertia:
@@ -654,10 +662,7 @@ def run_pose_init(
                 indices = search.assign(body, block, templates=templates)
                 grid_rotations.append(search.grid.rotations[np.asarray(indices)])
             observed = np.concatenate(grid_rotations).astype(np.float32)
-            # J held at the refinement's, or fitted afresh from it (one start) to every path.
-            fit_spec = dataclasses.replace(spec.fit, fit_inertia=spec.label_fit_inertia, inertia_starts=1)
-            start = trajectory_fit.initial_params(observed, fitted_inertia)
-            fit = trajectory_fit.fit_trajectories(observed, fit_spec, params=start)
+            fit = _fit_labels(spec, observed, fitted_inertia)  # J held at the refinement's, or fitted from it
             rotations.append(fit.rotations)
             if spec.label_fit_inertia:
                 labelled["inertia"] = fit.inertia
