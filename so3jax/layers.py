@@ -6,8 +6,10 @@ computed:
 
 - `"xla"`: plain `lax.conv_general_dilated` / `flax.linen.max_pool`, differentiated by JAX.
   The fastest choice on GPU, and the reference every other implementation is tested against.
-- `"matmul_vjp"` (convolutions): the same forward `lax.conv`, with a `jax.custom_vjp`
-  backward. JAX's own conv transpose rules hand XLA's CPU backend convolutions (kernel
+- `"matmul_vjp"` (convolutions): the same forward `lax.conv` (or, with at most
+  `_PATCH_CHANNELS` output channels, one matrix product `x K[i, j]` for all nine kernel
+  positions followed by nine shifted sums), with a `jax.custom_vjp` backward (and a bias
+  whose gradient sums rows, not a tree over three axes). JAX's own conv transpose rules hand XLA's CPU backend convolutions (kernel
   gradients, padded input gradients) that it runs far below its matmul rate; here the
   kernel gradient is nine matrix products, one per kernel position,
   `dK[i, j] = X_pad[:, i:i+Ho, j:j+Wo, :]^T dY`, or, where one side has at most
@@ -63,24 +65,50 @@ def _pad_spatial(x: Images, pad: int) -> Images:
     return jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0))) if pad else x
 
 
+# At most this many channels on one side of a convolution, its kernel gradient is one
+# matrix product against that side's patches, and with at most this many output channels
+# its forward is one product followed by shifted sums (BUILD_NOTES.md, "Fast CPU layers").
+_PATCH_CHANNELS = 4
+
+
+def _tap_products_conv(x: Images, kernel: Kernel3x3, pad: int) -> Images:
+    # y[n, h, w, o] = sum_{i, j} z[n, h + i - p, w + j - p, i, j, o] with z = x K[i, j]
+    # (zero outside x): one product whose k^2 C_out outputs are wide enough for the matmul
+    # kernels, then k^2 shifted sums. XLA's CPU convolution runs a 16 -> 3 layer far
+    # below its rate (same sum, another order of float additions).
+    n, h, w, cin = x.shape
+    k, cout = kernel.shape[0], kernel.shape[3]
+    z = (x.reshape(-1, cin) @ kernel.transpose(2, 0, 1, 3).reshape(cin, k * k * cout)).reshape(n, h, w, k, k, cout)
+    out_h, out_w = h + 2 * pad - k + 1, w + 2 * pad - k + 1
+    y = jnp.zeros((n, out_h, out_w, cout), z.dtype)
+    for i in range(k):
+        top, bottom = max(0, pad - i), min(out_h, h + pad - i)
+        for j in range(k):
+            left, right = max(0, pad - j), min(out_w, w + pad - j)
+            if top < bottom and left < right:
+                source = z[:, top + i - pad : bottom + i - pad, left + j - pad : right + j - pad, i, j]
+                y = y.at[:, top:bottom, left:right].add(source)
+    return y
+
+
+def _forward_conv(x: Images, kernel: Kernel3x3, pad: int) -> Images:
+    # The matmul_vjp forward: XLA's convolution, or tap products for few output channels.
+    return _tap_products_conv(x, kernel, pad) if kernel.shape[3] <= _PATCH_CHANNELS else _xla_conv(x, kernel, pad)
+
+
 def _input_grad(dy: Images, kernel: Kernel3x3, pad: int) -> Images:
     # The adjoint of a k x k correlation padded by p is a correlation with the flipped
     # kernel padded by k - 1 - p: a forward conv, which XLA's CPU backend runs fast.
-    return _xla_conv(dy, jnp.flip(kernel, (0, 1)).swapaxes(2, 3), kernel.shape[0] - 1 - pad)
+    return _forward_conv(dy, jnp.flip(kernel, (0, 1)).swapaxes(2, 3), kernel.shape[0] - 1 - pad)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _conv_matmul_vjp(x: Images, kernel: Kernel3x3, pad: int) -> Images:
-    return _xla_conv(x, kernel, pad)
+    return _forward_conv(x, kernel, pad)
 
 
 def _conv_matmul_vjp_fwd(x, kernel, pad):
-    return _xla_conv(x, kernel, pad), (x, kernel)
-
-
-# At most this many channels on one side of a convolution, its kernel gradient is one
-# matrix product against that side's patches (BUILD_NOTES.md, "Fast CPU layers").
-_PATCH_CHANNELS = 4
+    return _forward_conv(x, kernel, pad), (x, kernel)
 
 
 def _kernel_grad(x_padded: Images, dy: Images) -> Kernel3x3:
@@ -130,6 +158,36 @@ def _conv_matmul_vjp_bwd(pad, residuals, dy):
 _conv_matmul_vjp.defvjp(_conv_matmul_vjp_fwd, _conv_matmul_vjp_bwd)
 
 
+def _channel_sum(dy: Images) -> Bias:
+    # sum over (n, h, w) of dy[n, h, w, o] as sums of the rows of the (n h, w o) matrix, then
+    # of its w groups: XLA's CPU backend runs a reduction over the leading three axes as a
+    # tree of windows, ~4x slower (BUILD_NOTES.md, "Fast CPU layers").
+    n, h, w, c = dy.shape
+    return dy.reshape(n * h, w * c).sum(0).reshape(w, c).sum(0)
+
+
+@jax.custom_vjp
+def _add_bias_matmul_vjp(y: Images, bias: Bias) -> Images:
+    return y + bias
+
+
+def _add_bias_matmul_vjp_fwd(y, bias):
+    return y + bias, None
+
+
+def _add_bias_matmul_vjp_bwd(_, dy):
+    return dy, _channel_sum(dy)
+
+
+_add_bias_matmul_vjp.defvjp(_add_bias_matmul_vjp_fwd, _add_bias_matmul_vjp_bwd)
+
+
+def _add_bias(y: Images, bias: Bias | None, impl: str) -> Images:
+    if bias is None:
+        return y
+    return _add_bias_matmul_vjp(y, bias) if impl == "matmul_vjp" else y + bias
+
+
 _CONV_IMPLS: dict[str, Callable[[Images, Kernel3x3, int], Images]] = {
     "xla": _xla_conv,
     "matmul_vjp": _conv_matmul_vjp,
@@ -165,8 +223,7 @@ def conv2d(
         The convolved images, `(N, H', W', C_out)`.
     """
     _check_conv_arguments("conv2d", kernel, padding, impl)
-    y = _CONV_IMPLS[impl](x, kernel, _PAD[padding])
-    return y if bias is None else y + bias
+    return _add_bias(_CONV_IMPLS[impl](x, kernel, _PAD[padding]), bias, impl)
 
 
 @jax.custom_vjp
@@ -347,7 +404,7 @@ def upsample_conv2d(
     n, h, w, _ = phases.shape
     cout = kernel.shape[3]
     y = phases.reshape(n, h, w, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, 2 * h, 2 * w, cout)
-    return y if bias is None else y + bias
+    return _add_bias(y, bias, impl)
 
 
 class Conv3x3(nn.Module):

@@ -207,6 +207,17 @@ class _RayBlock(nn.Module):
         return carry, nn.Dense(3)(x)
 
 
+def chunk_layout(count: int, chunk_size: int) -> tuple[int, int]:
+    """``(number, size)`` of the balanced chunks `_per_example` runs ``count`` examples in.
+
+    As many chunks as chunks of ``chunk_size`` need, each the count over that number
+    rounded up, so the zero padding is less than one example a chunk: 608 images in 8
+    chunks of 76 (not 80, with 32 padding images).
+    """
+    number = -(-count // chunk_size)
+    return number, -(-count // number)
+
+
 def _per_example(block: type[nn.Module], x: jax.Array, chunk_size: int, name: str, **fields) -> jax.Array:
     """Applies a per-example block to ``x``, in chunks of ``chunk_size`` examples if > 0.
 
@@ -214,12 +225,13 @@ def _per_example(block: type[nn.Module], x: jax.Array, chunk_size: int, name: st
     result and its gradients equal the one-shot application (tested). On CPU it keeps a
     chunk's activations in cache (train step at batch 256: 367 -> 521 images/s, BUILD_NOTES.md).
     The parameters are broadcast to every chunk (`nn.scan`), so both paths have the same
-    parameter tree. The last chunk is padded with zeros, which are dropped afterwards.
+    parameter tree. The chunks are balanced (`chunk_layout`); the last is padded with
+    zeros, which are dropped afterwards.
     """
     count = jax.tree.leaves(x)[0].shape[0]
     if chunk_size <= 0 or count <= chunk_size:
         return block(name=name, **fields)(None, x)[1]
-    num_chunks = -(-count // chunk_size)
+    num_chunks, chunk_size = chunk_layout(count, chunk_size)
 
     def to_chunks(leaf):
         padded = jnp.concatenate([leaf, jnp.zeros((num_chunks * chunk_size - count, *leaf.shape[1:]), leaf.dtype)])

@@ -75,9 +75,13 @@ def test_conv2d_and_its_gradients_equal_the_xla_reference_in_float64(padding, sh
                 np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12, err_msg=f"{impl} {name}")
 
 
-def test_conv2d_and_its_gradients_equal_the_xla_reference_in_float32():
-    args = _conv_inputs((2, 10, 9, 16, 8), jnp.float32)
-    for padding in PADDINGS:
+@pytest.mark.parametrize(
+    "shape, paddings",
+    [((2, 10, 9, 16, 8), PADDINGS), ((2, 26, 26, 16, 3), ["FULL"])],  # the second: the decoder's last layer
+)
+def test_conv2d_and_its_gradients_equal_the_xla_reference_in_float32(shape, paddings):
+    args = _conv_inputs(shape, jnp.float32)
+    for padding in paddings:
         want = _conv_vjp("xla", padding, *args)
         for impl in CONV_IMPLS[1:]:
             got = _conv_vjp(impl, padding, *args)

@@ -152,6 +152,18 @@ def test_inertia_parameters_start_isotropic_and_are_learnable():
     np.testing.assert_allclose(model.inverse_inertia_of(variables["params"]), np.diag([1.0, 1 / 2, 1 / 3]), rtol=1e-6)
 
 
+@pytest.mark.parametrize("count, size", [(608, 80), (4864, 80), (2560, 80), (14, 3), (81, 80), (160, 80)])
+def test_chunk_layout_is_as_few_chunks_as_the_size_allows_with_less_than_one_padding_image_each(count, size):
+    number, each = networks.chunk_layout(count, size)
+    assert number == -(-count // size) and each <= size
+    assert 0 <= number * each - count < number
+
+
+def test_chunk_layout_of_the_decoder_at_batch_32_by_10():
+    # 32 windows decode 32 x 19 = 608 images: 8 chunks of 76, where chunks of 80 pad 32.
+    assert networks.chunk_layout(608, 80) == (8, 76)
+
+
 @pytest.mark.parametrize("conv_impl", ["matmul_vjp"])  # the CPU path, where chunking is on
 def test_chunked_convolution_blocks_give_the_same_losses_and_gradients(conv_impl):
     # 2 windows x 4 frames: 8 encoder images and 14 decoder images, in chunks of 3 (so
