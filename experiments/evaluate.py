@@ -58,6 +58,12 @@ def main(argv):
         f"  pose residual {pose['residual_rad']:.3f} rad (median {pose['residual_median_rad']:.3f}), "
         f"{100 * pose['fraction_within_0.2_rad']:.1f} % of test frames within 0.2 rad"
     )
+    at_truth = pose.get("decoder_at_aligned_truth")
+    if at_truth:
+        print(
+            f"  decoder at the aligned true pose: pixel MSE x1e3 {at_truth['mean']:.2f} +- {at_truth['std']:.2f} "
+            f"(autoencoder {result['pixel_mse']['test']['autoencoder']['mean']:.2f}): the floor less the encoder's error"
+        )
     for row in pose.get("by_face_on_view", []):
         if row["mean_rad"] is not None:
             low, high = row["face_on_deg"]

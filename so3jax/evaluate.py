@@ -238,6 +238,55 @@ def evaluate_split(
     )
 
 
+def decoder_mse_at_rotations(
+    spec: model.ModelSpec, variables, images: np.ndarray, rotations: np.ndarray, protocol: Protocol, *, chunk: int = 32
+) -> np.ndarray:
+    """Pixel MSE of the decoder drawing the scored frames from given rotations, ``D(R_t)``.
+
+    With the aligned true rotations (``C R_true B^T``, `so3jax.alignment.align_latent_frame`)
+    this is what the decoder draws with the pose exactly right: beside the autoencoder's
+    ``D(E(I_t))``, it splits the floor into the decoder's own error and the encoder's.
+
+    Args:
+      spec: the model spec; a decoder that max-unpools with the encoder's indices has no
+        image of a rotation alone, and is refused.
+      variables: ``{"params", "batch_stats"}``.
+      images: ``(N, T, h, w, 3)`` uint8 frames.
+      rotations: ``(N, H, 3, 3)``, one for each scored frame ``first .. first + H - 1``.
+      protocol: the scored frames.
+      chunk: trajectories per jitted call; the last chunk is padded, so one compile.
+
+    Returns:
+      ``(N, H)`` per-frame pixel MSE.
+    """
+    if spec.unpool_with_ground_truth_indices:
+        raise ValueError(
+            "a decoder that max-unpools with the encoder's pooling indices draws no frame from a rotation alone"
+        )
+    first, count = protocol.first_scored_frame, protocol.num_frames
+    if rotations.shape != (images.shape[0], protocol.horizon, 3, 3):
+        raise ValueError(
+            f"rotations must be (N, {protocol.horizon}, 3, 3) for {images.shape[0]} trajectories, got {rotations.shape}"
+        )
+
+    def one(variables, raw_frames, trajectory_rotations):
+        decoded, _ = model.decode(spec, variables, trajectory_rotations, train=False)
+        return frame_mse(decoded, raw_frames[first:count].astype(jnp.float32) / 255.0)
+
+    batched = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+    outputs = []
+    for begin in range(0, len(images), chunk):
+        block = np.asarray(images[begin : begin + chunk, :count])
+        block_rotations = np.asarray(rotations[begin : begin + chunk], np.float32)
+        size = len(block)
+        if size < chunk:
+            block = np.concatenate([block, np.zeros((chunk - size, *block.shape[1:]), block.dtype)])
+            padding = np.broadcast_to(np.eye(3, dtype=np.float32), (chunk - size, *block_rotations.shape[1:]))
+            block_rotations = np.concatenate([block_rotations, padding])
+        outputs.append(np.asarray(batched(variables, block, block_rotations))[:size])
+    return np.concatenate(outputs)
+
+
 def summarise(per_step_mse: np.ndarray) -> dict:
     """Mean and spread of an ``(N, H)`` per-step MSE, x `MSE_SCALE` as the paper's tables.
 

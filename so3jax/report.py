@@ -282,6 +282,31 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
     return report, curves
 
 
+def decoder_at_aligned_truth(spec, variables, dataset, index, pose: dict, protocol, *, chunk: int = 32) -> dict:
+    """The decoder's pixel MSE (x1e3, as the tables) on a split's scored frames, drawn from the aligned truth.
+
+    Args:
+      spec, variables: the model (not the leaky decoder: `so3jax.evaluate.decoder_mse_at_rotations`).
+      dataset: the whole dataset.
+      index: the split's trajectories.
+      pose: that split's ``latent["alignment"]`` (its ``world_rotation`` ``C`` and
+        ``body_rotation`` ``B``).
+      protocol: the evaluation protocol.
+      chunk: trajectories per jitted call.
+
+    Returns:
+      ``{"mean", "std", "per_step_mean"}`` of ``D(C R_true B^T)`` against the frames, the
+      autoencoder row's statistics with the encoder's error taken out.
+    """
+    world, body = np.asarray(pose["world_rotation"]), np.asarray(pose["body_rotation"])
+    true = np.asarray(dataset.rotations[index][:, protocol.first_scored_frame : protocol.num_frames], np.float64)
+    errors = evaluate.decoder_mse_at_rotations(
+        spec, variables, dataset.images[index], world @ true @ body.T, protocol, chunk=chunk
+    )
+    summary = evaluate.summarise(errors)
+    return {name: summary[name] for name in ("mean", "std", "per_step_mean")}
+
+
 def _figures(
     workdir, spec, variables, dataset, test_index, result, protocol, latent, curves, records, test_rows
 ) -> dict:
@@ -484,9 +509,17 @@ def evaluate_workdir(
     if "test" not in results:
         raise ValueError(f"{workdir}: the dataset's test split is empty (config.dataset.test_fraction)")
     latent, curves = latent_report(spec, variables, dataset, splits["test"], results["test"], protocol)
+    if not spec.unpool_with_ground_truth_indices:
+        latent["alignment"]["decoder_at_aligned_truth"] = decoder_at_aligned_truth(
+            spec, variables, dataset, splits["test"], latent["alignment"], protocol, chunk=chunk
+        )
     latent_val = None
     if "val" in results:
         latent_val, _ = latent_report(spec, variables, dataset, splits["val"], results["val"], protocol)
+        if not spec.unpool_with_ground_truth_indices:
+            latent_val["alignment"]["decoder_at_aligned_truth"] = decoder_at_aligned_truth(
+                spec, variables, dataset, splits["val"], latent_val["alignment"], protocol, chunk=chunk
+            )
     figure_paths = _figures(
         workdir, spec, variables, dataset, splits["test"], results["test"], protocol,
         latent, curves, records, rows["test"],

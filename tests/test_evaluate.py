@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from PIL import Image
+from scipy.spatial.transform import Rotation as ScipyRotation
 
 from so3jax import evaluate, model, report
 
@@ -56,6 +57,25 @@ def test_a_model_that_returns_the_truth_scores_zero_and_the_reference_rows_match
     assert summary["std"] == pytest.approx(1e3 * repeat.mean(axis=1).std(), rel=1e-5)
     assert len(summary["per_step_mean"]) == 4 and summary["num_trajectories"] == 5
     np.testing.assert_allclose(summary["per_trajectory"], 1e3 * repeat.mean(axis=1), rtol=1e-5)
+
+
+def test_the_decoder_at_given_rotations_matches_decoding_them_by_hand():
+    spec = model.ModelSpec()
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    images = _images(num=3)
+    rotations = (
+        ScipyRotation.random(3 * PROTOCOL.horizon, random_state=1).as_matrix().reshape(3, PROTOCOL.horizon, 3, 3)
+    )
+    got = evaluate.decoder_mse_at_rotations(spec, variables, images, rotations, PROTOCOL, chunk=2)
+    decoded, _ = model.decode(spec, variables, jnp.asarray(rotations.reshape(-1, 3, 3), jnp.float32), train=False)
+    scored = images[:, 9:13].astype(np.float64) / 255.0
+    want = np.mean((np.asarray(decoded, np.float64).reshape(scored.shape) - scored) ** 2, axis=(-3, -2, -1))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    with pytest.raises(ValueError, match=r"\(N, 4, 3, 3\)"):
+        evaluate.decoder_mse_at_rotations(spec, variables, images, rotations[:, :3], PROTOCOL)
+    leaky = model.ModelSpec(unpool_with_ground_truth_indices=True)
+    with pytest.raises(ValueError, match="pooling indices"):
+        evaluate.decoder_mse_at_rotations(leaky, variables, images, rotations, PROTOCOL)
 
 
 @pytest.mark.parametrize(
@@ -143,7 +163,11 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     clear = result["latent"]["speed_clear_of_face_on"]
     assert set(clear) == {"clear_deg", "fraction_of_pairs", "speed_ratio", "median_speed_ratio"}
     assert 0 <= clear["fraction_of_pairs"] <= 1 and clear["median_speed_ratio"] > 0
-    assert "pose residual" in stdout and "deg from face-on" in stdout
+    # The decoder drawing the scored test frames from the aligned true rotations.
+    for latent in (result["latent"], result["latent_val"]):
+        at_truth = latent["alignment"]["decoder_at_aligned_truth"]
+        assert len(at_truth["per_step_mean"]) == 3 and at_truth["mean"] > 0 and at_truth["std"] >= 0
+    assert "pose residual" in stdout and "deg from face-on" in stdout and "decoder at the aligned true pose" in stdout
     # The validation split's latent report (what recipes are chosen on) has the same keys.
     assert set(result["latent_val"]) == set(result["latent"])
     assert result["latent_val"]["inertia"]["learned_normalised_moments"] == inertia["learned_normalised_moments"]
