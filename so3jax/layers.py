@@ -8,9 +8,9 @@ computed:
   The fastest choice on GPU, and the reference every other implementation is tested against.
 - `"matmul_vjp"` (convolutions): the same forward `lax.conv` (or, with at most
   `_PATCH_CHANNELS` output channels, one matrix product `x K[i, j]` for all nine kernel
-  positions followed by nine shifted sums), with a `jax.custom_vjp` backward (and a bias
-  whose gradient sums rows, not a tree over three axes). JAX's own conv transpose rules hand XLA's CPU backend convolutions (kernel
-  gradients, padded input gradients) that it runs far below its matmul rate; here the
+  positions followed by nine shifted sums), with a `jax.custom_vjp` backward. JAX's own
+  conv transpose rules hand XLA's CPU backend convolutions (kernel gradients, padded
+  input gradients) that it runs far below its matmul rate; here the
   kernel gradient is nine matrix products, one per kernel position,
   `dK[i, j] = X_pad[:, i:i+Ho, j:j+Wo, :]^T dY`, or, where one side has at most
   `_PATCH_CHANNELS` channels, a single product against that side's 3x3 patches; the input
@@ -158,36 +158,6 @@ def _conv_matmul_vjp_bwd(pad, residuals, dy):
 _conv_matmul_vjp.defvjp(_conv_matmul_vjp_fwd, _conv_matmul_vjp_bwd)
 
 
-def _channel_sum(dy: Images) -> Bias:
-    # sum over (n, h, w) of dy[n, h, w, o] as sums of the rows of the (n h, w o) matrix, then
-    # of its w groups: XLA's CPU backend runs a reduction over the leading three axes as a
-    # tree of windows, ~4x slower (BUILD_NOTES.md, "Fast CPU layers").
-    n, h, w, c = dy.shape
-    return dy.reshape(n * h, w * c).sum(0).reshape(w, c).sum(0)
-
-
-@jax.custom_vjp
-def _add_bias_matmul_vjp(y: Images, bias: Bias) -> Images:
-    return y + bias
-
-
-def _add_bias_matmul_vjp_fwd(y, bias):
-    return y + bias, None
-
-
-def _add_bias_matmul_vjp_bwd(_, dy):
-    return dy, _channel_sum(dy)
-
-
-_add_bias_matmul_vjp.defvjp(_add_bias_matmul_vjp_fwd, _add_bias_matmul_vjp_bwd)
-
-
-def _add_bias(y: Images, bias: Bias | None, impl: str) -> Images:
-    if bias is None:
-        return y
-    return _add_bias_matmul_vjp(y, bias) if impl == "matmul_vjp" else y + bias
-
-
 _CONV_IMPLS: dict[str, Callable[[Images, Kernel3x3, int], Images]] = {
     "xla": _xla_conv,
     "matmul_vjp": _conv_matmul_vjp,
@@ -223,7 +193,8 @@ def conv2d(
         The convolved images, `(N, H', W', C_out)`.
     """
     _check_conv_arguments("conv2d", kernel, padding, impl)
-    return _add_bias(_CONV_IMPLS[impl](x, kernel, _PAD[padding]), bias, impl)
+    y = _CONV_IMPLS[impl](x, kernel, _PAD[padding])
+    return y if bias is None else y + bias
 
 
 @jax.custom_vjp
@@ -404,7 +375,7 @@ def upsample_conv2d(
     n, h, w, _ = phases.shape
     cout = kernel.shape[3]
     y = phases.reshape(n, h, w, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5).reshape(n, 2 * h, 2 * w, cout)
-    return _add_bias(y, bias, impl)
+    return y if bias is None else y + bias
 
 
 class Conv3x3(nn.Module):

@@ -509,16 +509,13 @@ def evaluate_workdir(
     if "test" not in results:
         raise ValueError(f"{workdir}: the dataset's test split is empty (config.dataset.test_fraction)")
     latent, curves = latent_report(spec, variables, dataset, splits["test"], results["test"], protocol)
-    if not spec.unpool_with_ground_truth_indices:
-        latent["alignment"]["decoder_at_aligned_truth"] = decoder_at_aligned_truth(
-            spec, variables, dataset, splits["test"], latent["alignment"], protocol, chunk=chunk
-        )
     latent_val = None
     if "val" in results:
         latent_val, _ = latent_report(spec, variables, dataset, splits["val"], results["val"], protocol)
-        if not spec.unpool_with_ground_truth_indices:
-            latent_val["alignment"]["decoder_at_aligned_truth"] = decoder_at_aligned_truth(
-                spec, variables, dataset, splits["val"], latent_val["alignment"], protocol, chunk=chunk
+    for split, split_latent in (("test", latent), ("val", latent_val)):
+        if split_latent is not None and not spec.unpool_with_ground_truth_indices:
+            split_latent["alignment"]["decoder_at_aligned_truth"] = decoder_at_aligned_truth(
+                spec, variables, dataset, splits[split], split_latent["alignment"], protocol, chunk=chunk
             )
     figure_paths = _figures(
         workdir, spec, variables, dataset, splits["test"], results["test"], protocol,
