@@ -7,7 +7,11 @@ A method conditions on the frames just before them and on nothing else:
 
 - the Lie-Poisson model on 2 frames, ``first - 2`` and ``first - 1``: ``q_0`` and
   ``pi_0 = J log(R_{first-2}^T R_{first-1}) / dt`` at frame ``first - 2``, rolled out
-  ``horizon + 1`` frames; the states of frames ``first ..`` are decoded; an encoder
+  ``horizon + 1`` frames; the states of frames ``first ..`` are decoded. With an
+  initial state of ``k`` frames (`so3jax.model.ModelSpec.initial_state_frames`) it
+  conditions on ``first - k .. first - 1``, and the state at ``first - k`` is the
+  least-squares geodesic through their encodings, rolled out ``horizon + k - 1``
+  frames (`so3jax.model.initial_state_from_encodings`); an encoder
   with a context of ``k`` frames (`so3jax.model.ModelSpec.encoder_context`) also reads
   the ``k - 1`` frames before each (`conditioning_frames`);
 - the LSTM on 9 frames, ``first - 9 .. first - 1``, then recursively on its own output;
@@ -29,6 +33,7 @@ One function handles one trajectory (`rollout_trajectory`); `evaluate_split` jit
 """
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -38,14 +43,20 @@ from tqdm.auto import tqdm
 
 from so3jax import baselines, dynamics, inertia, model, so3
 
-# The paper's conditioning frames per method (appendix "Baselines"; the model needs 2).
+# The paper's conditioning frames per method (appendix "Baselines"; the model needs 2,
+# or ModelSpec.initial_state_frames).
 CONDITIONING_FRAMES = {"lie_poisson": 2, "lstm": 9, "neural_ode": 1}
 MSE_SCALE = 1e3  # the paper's tables multiply pixel MSE by 1e3
 
 
+def method_frames(dynamics: str, initial_state_frames: int = 2) -> int:
+    """Frames a method conditions on, not counting the encoder's context."""
+    return initial_state_frames if dynamics == "lie_poisson" else CONDITIONING_FRAMES[dynamics]
+
+
 def conditioning_frames(spec: model.ModelSpec) -> int:
     """Frames before the first scored one that a model reads: its method's and its encoder's context."""
-    return CONDITIONING_FRAMES[spec.dynamics] + spec.context_frames
+    return method_frames(spec.dynamics, spec.initial_state_frames) + spec.context_frames
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,8 +101,9 @@ class TrajectoryRollout(NamedTuple):
       encoded_rotations: ``(F+H-c, 3, 3)`` encodings of frames ``c .. F+H-1``, ``c =
         spec.context_frames`` (0 for the paper's one-frame encoder).
       predicted_rotations: ``(H, 3, 3)`` predicted rotations of frames ``F ..``.
-      predicted_momenta: ``(H+2, 3)`` Lie-Poisson rollout momenta of frames
-        ``F-2 .. F+H-1`` (model units); zeros for the baselines.
+      predicted_momenta: ``(H+k, 3)`` Lie-Poisson rollout momenta of frames
+        ``F-k .. F+H-1`` (model units; ``k = spec.initial_state_frames``); zeros for
+        the baselines.
     """
 
     predictions: jax.Array
@@ -119,22 +131,23 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
     # Encodings of frames c .. F+H-1 (c = spec.context_frames): frame t is encoded[t - c].
     encoded, masks, _ = model.encode_sequence_for_decoding(spec, variables, frames)
     frame_of = lambda t: t - spec.context_frames  # noqa: E731
-    momenta = jnp.zeros((horizon + 2, 3), frames.dtype)
+    k = spec.initial_state_frames
+    momenta = jnp.zeros((horizon + k, 3), frames.dtype)
     if spec.dynamics == "lie_poisson":
         inertia_tensor = inertia.spd_from_params(params["inertia"])
-        start = model.initial_state(
-            encoded[frame_of(first - 2)], encoded[frame_of(first - 1)], inertia_tensor, spec.frame_dt
+        start = model.initial_state_from_encodings(
+            encoded[frame_of(first - k) : frame_of(first)], inertia_tensor, spec.frame_dt
         )
         states = dynamics.rollout(
             start.q,
             start.pi,
             jnp.linalg.inv(inertia_tensor),
             spec.frame_dt,
-            horizon + 1,
+            horizon + k - 1,
             solver=spec.solver,
             substeps=spec.rk4_substeps,
         )
-        predicted, momenta = so3.quaternion_to_rotation(states.q[2:]), states.pi
+        predicted, momenta = so3.quaternion_to_rotation(states.q[k:]), states.pi
     elif spec.dynamics == "lstm":
         conditioning = baselines.latent_from_rotation(
             encoded[frame_of(first - CONDITIONING_FRAMES["lstm"]) : frame_of(first)]
@@ -173,7 +186,7 @@ class SplitEvaluation(NamedTuple):
         and ``"autoencoder"``.
       encoded_rotations: ``(N, F+H-c, 3, 3)``, frames ``c .. F+H-1`` (`TrajectoryRollout`).
       predicted_rotations: ``(N, H, 3, 3)``.
-      predicted_momenta: ``(N, H+2, 3)``.
+      predicted_momenta: ``(N, H+k, 3)`` (`TrajectoryRollout`).
     """
 
     per_step_mse: dict[str, np.ndarray]
@@ -225,14 +238,10 @@ def evaluate_split(
         return errors, rollout.encoded_rotations, rollout.predicted_rotations, rollout.predicted_momenta
 
     batched = jax.jit(jax.vmap(one, in_axes=(None, 0)))
-    outputs = []
-    for begin in tqdm(range(0, len(images), chunk), desc=description, unit="chunk", disable=not show_progress):
-        block = np.asarray(images[begin : begin + chunk, :count])
-        size = len(block)
-        if size < chunk:
-            block = np.concatenate([block, np.zeros((chunk - size, *block.shape[1:]), block.dtype)])
-        outputs.append(jax.tree.map(lambda x, size=size: np.asarray(x)[:size], batched(variables, block)))
-    errors, encoded, predicted, momenta = jax.tree.map(lambda *xs: np.concatenate(xs), *outputs)
+    errors, encoded, predicted, momenta = chunked_map(
+        functools.partial(batched, variables), [images[:, :count]], chunk,
+        description=description, show_progress=show_progress,
+    )  # fmt: skip
     return SplitEvaluation(
         per_step_mse=errors, encoded_rotations=encoded, predicted_rotations=predicted, predicted_momenta=momenta
     )
@@ -274,17 +283,33 @@ def decoder_mse_at_rotations(
         return frame_mse(decoded, raw_frames[first:count].astype(jnp.float32) / 255.0)
 
     batched = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+    return chunked_map(
+        functools.partial(batched, variables), [images[:, :count], np.asarray(rotations, np.float32)], chunk
+    )
+
+
+def chunked_map(batched, arrays, chunk: int, *, description: str = "", show_progress: bool = False):
+    """``batched`` over chunks of ``chunk`` rows of each of ``arrays``, one compile.
+
+    Args:
+      batched: a jitted function of one block of each array, ``(chunk, ...)``, returning
+        a pytree of arrays with a leading axis of ``chunk`` rows, each row depending on
+        its own rows of the blocks alone (a ``jax.vmap``).
+      arrays: arrays with the same leading size ``N`` (a memmap is read chunk by chunk).
+      chunk: rows a call; the last chunk is padded to it by repeating its last row.
+      description: progress-bar label.
+      show_progress: draw a progress bar.
+
+    Returns:
+      The pytree of numpy arrays of ``N`` rows, the padding cut off.
+    """
     outputs = []
-    for begin in range(0, len(images), chunk):
-        block = np.asarray(images[begin : begin + chunk, :count])
-        block_rotations = np.asarray(rotations[begin : begin + chunk], np.float32)
-        size = len(block)
-        if size < chunk:
-            block = np.concatenate([block, np.zeros((chunk - size, *block.shape[1:]), block.dtype)])
-            padding = np.broadcast_to(np.eye(3, dtype=np.float32), (chunk - size, *block_rotations.shape[1:]))
-            block_rotations = np.concatenate([block_rotations, padding])
-        outputs.append(np.asarray(batched(variables, block, block_rotations))[:size])
-    return np.concatenate(outputs)
+    for begin in tqdm(range(0, len(arrays[0]), chunk), desc=description, unit="chunk", disable=not show_progress):
+        blocks = [np.asarray(array[begin : begin + chunk]) for array in arrays]
+        size = len(blocks[0])
+        blocks = [np.concatenate([block, np.repeat(block[-1:], chunk - size, axis=0)]) for block in blocks]
+        outputs.append(jax.tree.map(lambda x, size=size: np.asarray(x)[:size], batched(*blocks)))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *outputs)
 
 
 def summarise(per_step_mse: np.ndarray) -> dict:

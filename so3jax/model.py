@@ -8,7 +8,9 @@ For a window of ``tau`` frames ``I_0 .. I_{tau-1}``:
    a window carries ``k - 1`` leading context frames that are encoded into no rotation
    of their own (``windows`` are then ``(B, k - 1 + tau, H, W, 3)``);
 2. the initial state comes from the first two encodings: ``q_0 = quat(R_enc_0)``,
-   ``Omega_0 = log(R_enc_0^T R_enc_1) / dt`` and ``pi_0 = J Omega_0``;
+   ``Omega_0 = log(R_enc_0^T R_enc_1) / dt`` and ``pi_0 = J Omega_0`` (the paper's); or,
+   with ``ModelSpec.initial_state_frames = k > 2``, from the least-squares geodesic
+   through the first ``k`` encodings (`initial_state_from_encodings`);
 3. ``(q, pi)`` is rolled out ``tau - 1`` frames with the learned ``J^-1``;
 4. each predicted rotation ``R_hat_t`` (``t >= 1``) is decoded from its own
    ``s2s2_from_rotation`` alone, and every encoding is decoded for the autoencoder term.
@@ -33,6 +35,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from so3jax import baselines, dynamics, inertia, so3
@@ -80,6 +83,10 @@ class ModelSpec:
         ``encoder_context - 1`` frames before it, stacked on the channels (1: the paper's
         one-frame encoder). One frame cannot tell apart the poses a face's symmetry maps
         onto each other when the camera sees the box face-on; the frames before it can.
+      initial_state_frames: encodings the Lie-Poisson initial state is fitted to
+        (`initial_state_from_encodings`; 2: the paper's ``pi_0 = J log(R_0^T R_1) / dt``).
+        Each encoding is a few hundredths of a radian off, as much as the body turns in
+        a frame, so two frames give a noisy rate; more average the noise out.
     """
 
     image_size: int = 28
@@ -97,8 +104,18 @@ class ModelSpec:
     ray_decoder_depth: int = 3
     ray_decoder_octaves: int = 0
     encoder_context: int = 1
+    initial_state_frames: int = 2
 
     def __post_init__(self):
+        if not (isinstance(self.initial_state_frames, int) and self.initial_state_frames >= 2):
+            raise ValueError(
+                f"initial_state_frames must be an integer of at least 2, got {self.initial_state_frames!r}"
+            )
+        if self.initial_state_frames != 2 and self.dynamics != "lie_poisson":
+            raise ValueError(
+                f"initial_state_frames={self.initial_state_frames} needs dynamics='lie_poisson' (the baselines "
+                f"have no rigid-body state), got {self.dynamics!r}"
+            )
         if not (isinstance(self.encoder_context, int) and self.encoder_context >= 1):
             raise ValueError(f"encoder_context must be a positive integer, got {self.encoder_context!r}")
         if self.unpool_with_ground_truth_indices and self.encoder_context != 1:
@@ -126,7 +143,8 @@ class WindowPrediction(NamedTuple):
     Attributes:
       encoded_rotations: ``(B, tau, 3, 3)`` ``R_enc_t``.
       reconstructions: ``(B, tau, H, W, 3)`` ``D(E(I_t))``.
-      predicted_rotations: ``(B, tau, 3, 3)`` predicted rotations (``t = 0`` is ``R_enc_0``).
+      predicted_rotations: ``(B, tau, 3, 3)`` predicted rotations (``t = 0`` is the initial
+        state's: ``R_enc_0`` with the paper's two-frame state).
       predictions: ``(B, tau - 1, H, W, 3)`` frames ``t = 1 ..`` decoded from predictions.
       predicted_momenta: ``(B, tau, 3)`` rollout ``pi_t``.
       inverse_inertia: ``(3, 3)`` learned ``J^-1``.
@@ -351,6 +369,52 @@ def initial_state(rotation_0, rotation_1, inertia_tensor, frame_dt: float) -> dy
     return dynamics.RigidBodyState(q=so3.rotation_to_quaternion(rotation_0), pi=omega @ inertia_tensor.T)
 
 
+def geodesic_fit_weights(count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The least-squares line ``x_j ~ a + j b`` through ``count`` points, as weights.
+
+    Returns:
+      ``(alpha, beta)``, each ``(count,)``: ``a = sum_j alpha_j x_j`` and ``b = sum_j beta_j x_j``.
+    """
+    steps = np.arange(count, dtype=np.float64)
+    centred = steps - steps.mean()
+    beta = centred / np.sum(centred**2)
+    return 1.0 / count - steps.mean() * beta, beta
+
+
+def initial_state_from_encodings(rotations, inertia_tensor, frame_dt: float) -> dynamics.RigidBodyState:
+    """``(q_0, pi_0)`` at the first of ``k`` consecutive rotations: a least-squares geodesic.
+
+    The rotations are written in the tangent space of the first, ``x_j = log(R_0^T R_j)``,
+    and a line ``x_j = a + j b`` is fitted by least squares; the state is the line's start,
+    ``q_0 = quat(R_0 exp(a))``, with the body rate ``Omega = b / dt`` and ``pi_0 = J Omega``.
+    On a path of constant body rate, ``R_j = R_0 exp(j dt hat(Omega))``, this is exact; for
+    ``k = 2`` it is `initial_state` (the paper's). With independent errors of variance
+    ``s^2`` on each rotation, the rate's variance falls from ``2 s^2 / dt^2`` to
+    ``12 s^2 / (k (k^2 - 1) dt^2)`` (a twentieth at ``k = 5``), and the start's from ``s^2``
+    to ``2 (2k - 1) s^2 / (k (k + 1))``. The line is first order in the tangent space:
+    its error is of the order of the errors times the angle turned across the ``k``
+    frames, and of the rate's change over them (the rate is the one of the middle frames).
+
+    Args:
+      rotations: ``(..., k, 3, 3)`` consecutive rotations, ``k >= 2``.
+      inertia_tensor: ``(3, 3)`` ``J``.
+      frame_dt: time between the frames.
+
+    Returns:
+      The state at the first of the rotations.
+    """
+    count = rotations.shape[-3]
+    if count == 2:
+        return initial_state(rotations[..., 0, :, :], rotations[..., 1, :, :], inertia_tensor, frame_dt)
+    first = rotations[..., :1, :, :]
+    tangent = so3.log(jnp.swapaxes(first, -1, -2) @ rotations)  # (..., k, 3); x_0 = 0
+    alpha, beta = (jnp.asarray(w, rotations.dtype) for w in geodesic_fit_weights(count))
+    offset = jnp.einsum("j,...jc->...c", alpha, tangent)
+    omega = jnp.einsum("j,...jc->...c", beta, tangent) / frame_dt
+    start = first[..., 0, :, :] @ so3.exp(offset)
+    return dynamics.RigidBodyState(q=so3.rotation_to_quaternion(start), pi=omega @ inertia_tensor.T)
+
+
 def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, train: bool):
     """The full forward pass over a batch of windows (steps 1-4 of the module docstring).
 
@@ -358,7 +422,8 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
       spec: the model spec.
       variables: Flax variables.
       windows: ``(B, spec.context_frames + tau, H, W, 3)`` float frames in [0, 1],
-        ``tau >= 3``: the leading context frames, then the ``tau`` frames predicted.
+        ``tau >= spec.initial_state_frames + 1``: the leading context frames, then the
+        ``tau`` frames predicted.
       train: batch statistics mode.
 
     Returns:
@@ -366,10 +431,11 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
       windows (`predicted_frames`).
     """
     batch, tau = windows.shape[0], windows.shape[1] - spec.context_frames
-    if tau < 3:
+    needed = spec.initial_state_frames + 1
+    if tau < needed:
         raise ValueError(
-            f"windows need at least {spec.context_frames + 3} frames ({spec.context_frames} of encoder context, "
-            f"2 to condition, 1 to predict), got {windows.shape[1]}"
+            f"windows need at least {spec.context_frames + needed} frames ({spec.context_frames} of encoder context, "
+            f"{spec.initial_state_frames} to condition, 1 to predict), got {windows.shape[1]}"
         )
     params = variables["params"]
     frames = context_stacks(windows, spec.encoder_context).reshape(batch * tau, *windows.shape[2:4], -1)
@@ -381,7 +447,7 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
         inertia_tensor = inertia.spd_from_params(params["inertia"])
         inverse_inertia = jnp.linalg.inv(inertia_tensor)
         omegas = so3.angular_velocity(encoded[:, :-1], encoded[:, 1:], spec.frame_dt)
-        start = initial_state(encoded[:, 0], encoded[:, 1], inertia_tensor, spec.frame_dt)
+        start = initial_state_from_encodings(encoded[:, : spec.initial_state_frames], inertia_tensor, spec.frame_dt)
         rollout = jax.vmap(
             lambda q, pi: dynamics.rollout(
                 q, pi, inverse_inertia, spec.frame_dt, tau - 1, solver=spec.solver, substeps=spec.rk4_substeps

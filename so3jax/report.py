@@ -238,7 +238,7 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
     encoded_momenta = encoded_increments / dt @ body @ aligned_inertia.T
     midpoint_truth = 0.5 * (true_momenta[:, context:-1] + true_momenta[:, context + 1 :])
     predicted_momenta = scale * (spec.frame_dt / dt) * result.predicted_momenta.astype(np.float64) @ body
-    predicted_truth = true_momenta[:, first - 2 :]
+    predicted_truth = true_momenta[:, first - spec.initial_state_frames :]
 
     def relative_rms(estimate, truth):
         return float(np.sqrt(np.mean(np.sum((estimate - truth) ** 2, -1)) / np.mean(np.sum(truth**2, -1))))
@@ -266,7 +266,7 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
     encoded_at_frames = np.full((frames, 3), np.nan)
     encoded_at_frames[context + 1 : -1] = 0.5 * (encoded_momenta[0, :-1] + encoded_momenta[0, 1:])
     predicted_at_frames = np.full((frames, 3), np.nan)
-    predicted_at_frames[first - 2 :] = predicted_momenta[0]
+    predicted_at_frames[first - spec.initial_state_frames :] = predicted_momenta[0]
     curves.update(
         times=np.arange(frames),
         true_momenta=true_momenta[0],
@@ -440,6 +440,8 @@ def method_label(spec: model.ModelSpec, config) -> str:
             variants.append("latent weights " + "/".join(f"{weights[name]:g}" for name in PAPER_LATENT_WEIGHTS))
     if spec.encoder_context > 1:
         variants.append(f"{spec.encoder_context}-frame encoder")
+    if spec.initial_state_frames != 2:
+        variants.append(f"{spec.initial_state_frames}-frame initial state")
     if config.recipe.get("seq_len_curriculum", ""):
         variants.append(f"window curriculum {config.recipe.seq_len_curriculum}")
     if variants:
@@ -531,6 +533,7 @@ def evaluate_workdir(
             "decoder_kind": spec.decoder_kind,
             "conditioning_frames": evaluate.conditioning_frames(spec),
             "encoder_context": spec.encoder_context,
+            "initial_state_frames": spec.initial_state_frames,
             "dynamics_parameter_count": baselines.parameter_count(dynamics_params),
             "loss_weights": {name: float(value) for name, value in config.loss_weights.items()},
         },

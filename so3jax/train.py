@@ -159,13 +159,22 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             "config.model.unpool_with_ground_truth_indices needs config.model.encoder_context=1, got "
             f"{context} (the leak unpools one frame's pools)"
         )
-    # The method's conditioning frames and the encoder's context before each (so3jax.evaluate).
-    method_frames = evaluate.CONDITIONING_FRAMES[config.model.dynamics]
-    if config.get("eval") is not None and method_frames + context - 1 > config.eval.first_scored_frame:
+    state_frames = config.model.get("initial_state_frames", 2)
+    if not (isinstance(state_frames, int) and state_frames >= 2):
+        raise ValueError(f"config.model.initial_state_frames must be an integer of at least 2, got {state_frames!r}")
+    if state_frames != 2 and config.model.dynamics != "lie_poisson":
         raise ValueError(
-            f"config.model.encoder_context ({context}) needs {method_frames + context - 1} frames before the first "
-            f"scored one with config.model.dynamics={config.model.dynamics!r}, but config.eval.first_scored_frame is "
-            f"{config.eval.first_scored_frame}; use an encoder_context of at most "
+            f"config.model.initial_state_frames={state_frames} needs config.model.dynamics='lie_poisson' "
+            f"(the baselines have no rigid-body state), got {config.model.dynamics!r}"
+        )
+    # The method's conditioning frames and the encoder's context before each (so3jax.evaluate).
+    method_frames = evaluate.method_frames(config.model.dynamics, state_frames)
+    if config.get("eval") is not None and method_frames + context - 1 > config.eval.first_scored_frame:
+        with_state = f" with config.model.initial_state_frames={state_frames}" if state_frames != 2 else ""
+        raise ValueError(
+            f"config.model.encoder_context ({context}){with_state} needs {method_frames + context - 1} frames before "
+            f"the first scored one with config.model.dynamics={config.model.dynamics!r}, but "
+            f"config.eval.first_scored_frame is {config.eval.first_scored_frame}; use an encoder_context of at most "
             f"{config.eval.first_scored_frame - method_frames + 1}"
         )
     if config.model.unpool_with_ground_truth_indices and config.model.decoder_kind != "mirror":
@@ -231,6 +240,7 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         ray_decoder_depth=int(config.model.ray_decoder_depth),
         ray_decoder_octaves=int(config.model.ray_decoder_octaves),
         encoder_context=int(config.model.get("encoder_context", 1)),
+        initial_state_frames=int(config.model.get("initial_state_frames", 2)),
     )
 
 
@@ -358,9 +368,15 @@ def train_and_evaluate(
         raise ValueError("config.recipe.seq_len_curriculum needs config.training.num_steps > 0 (not epochs)")
     # A window also carries the encoder's leading context frames (so3jax.model.predict_windows).
     context = int(config.model.get("encoder_context", 1)) - 1
+    state_frames = int(config.model.get("initial_state_frames", 2))
     for _, length in stages:
+        field = "config.recipe.seq_len_curriculum" if len(stages) > 1 else "config.training.seq_len"
+        if length < state_frames + 1:
+            raise ValueError(
+                f"{field}: a window of {length} frames is too short for config.model.initial_state_frames="
+                f"{state_frames}; windows need at least {state_frames + 1} ({state_frames} to condition, 1 to predict)"
+            )
         if length + context > num_frames:
-            field = "config.recipe.seq_len_curriculum" if len(stages) > 1 else "config.training.seq_len"
             with_context = f" and {context} of encoder context" if context else ""
             raise ValueError(
                 f"{field}: a window of {length} frames{with_context} is longer than the {num_frames} frames of each "

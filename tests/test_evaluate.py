@@ -99,6 +99,60 @@ def test_every_method_is_scored_on_the_same_frames(dynamics, leaky):
     )
 
 
+@pytest.mark.parametrize("count", [2, 5])
+def test_a_k_frame_initial_state_rolls_a_constant_rate_path_out_exactly(monkeypatch, x64, count):
+    # An encoder that returns a path of constant body rate and J = I (Euler's equations keep
+    # Omega constant): the rollout from frames F-k .. F-1 must continue the path itself.
+    spec = model.ModelSpec(frame_dt=1.0, initial_state_frames=count)
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    omega, start = np.array([0.05, -0.08, 0.03]), ScipyRotation.random(random_state=count)
+    path = np.stack([(start * ScipyRotation.from_rotvec(t * omega)).as_matrix() for t in range(PROTOCOL.num_frames)])
+    monkeypatch.setattr(model, "encode_sequence_for_decoding", lambda *args: (jnp.asarray(path), None, None))
+    result = evaluate.rollout_trajectory(spec, variables, jnp.zeros((PROTOCOL.num_frames, 28, 28, 3)), PROTOCOL)
+    # RK4 at 0.1 rad a step is off ~1e-9 a step; a state one frame off is 0.1 rad off.
+    np.testing.assert_allclose(result.predicted_rotations, path[9:], atol=1e-6)
+    assert result.predicted_momenta.shape == (PROTOCOL.horizon + count, 3)
+    np.testing.assert_allclose(
+        result.predicted_momenta, np.broadcast_to(omega, (PROTOCOL.horizon + count, 3)), atol=1e-9
+    )
+    assert evaluate.conditioning_frames(spec) == count
+
+
+def test_a_k_frame_initial_state_reads_no_frame_before_its_conditioning_frames(monkeypatch, x64):
+    # Frames before F - k may be anything: the rollout does not change.
+    spec = model.ModelSpec(frame_dt=1.0, initial_state_frames=4)
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    rotations = ScipyRotation.random(PROTOCOL.num_frames, random_state=5).as_matrix()
+    other = rotations.copy()
+    other[:5] = ScipyRotation.random(5, random_state=6).as_matrix()
+    outputs = []
+    for path in (rotations, other):
+        monkeypatch.setattr(
+            model, "encode_sequence_for_decoding", lambda *args, path=path: (jnp.asarray(path), None, None)
+        )
+        frames = jnp.zeros((PROTOCOL.num_frames, 28, 28, 3))
+        outputs.append(evaluate.rollout_trajectory(spec, variables, frames, PROTOCOL).predicted_rotations)
+    np.testing.assert_array_equal(*outputs)
+    other[5] = ScipyRotation.random(random_state=7).as_matrix()
+    monkeypatch.setattr(model, "encode_sequence_for_decoding", lambda *args: (jnp.asarray(other), None, None))
+    moved = evaluate.rollout_trajectory(spec, variables, frames, PROTOCOL).predicted_rotations
+    assert not np.allclose(moved, outputs[0], atol=1e-3)
+
+
+def test_the_chunked_map_pads_the_last_chunk_and_cuts_the_padding_off():
+    shapes = []
+
+    def batched(a, b):
+        shapes.append((a.shape, b.shape))
+        return {"sum": a + b[:, :1], "first": a[:, 0]}
+
+    a, b = np.arange(10.0).reshape(5, 2), np.arange(15.0).reshape(5, 3)
+    out = evaluate.chunked_map(batched, [a, b], 2)
+    np.testing.assert_array_equal(out["sum"], a + b[:, :1])
+    np.testing.assert_array_equal(out["first"], a[:, 0])
+    assert shapes == [((2, 2), (2, 3))] * 3  # one shape: one compile under jax.jit
+
+
 def test_the_protocol_refuses_trajectories_too_short_or_too_little_conditioning():
     with pytest.raises(ValueError, match="too short to score frames 9..38"):
         evaluate.Protocol().check(num_frames=30, conditioning=2)
@@ -398,6 +452,8 @@ def test_a_run_s_label_names_each_departure_from_the_paper():
     config.recipe.seq_len_curriculum = "0:5,100:10"
     label = report.method_label(model.ModelSpec(decoder_kind="ray"), config)
     assert label == "Ours (Lie-Poisson) (ray decoder, latent weights 1/1/0, window curriculum 0:5,100:10)"
+    label = report.method_label(model.ModelSpec(encoder_context=5, initial_state_frames=5), default.get_config())
+    assert label == "Ours (Lie-Poisson) (5-frame encoder, 5-frame initial state)"
 
 
 def _old_workdir(tmp_path, **removed):

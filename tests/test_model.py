@@ -107,6 +107,75 @@ def test_initial_state_of_true_rotations_recovers_true_momentum(x64):
         np.testing.assert_allclose(estimate, midpoint_pi, atol=1e-3 * 50)
 
 
+@pytest.mark.parametrize("count", [3, 5])
+def test_the_k_frame_initial_state_is_exact_on_a_constant_body_rate(x64, count):
+    # R_j = R_0 exp(j dt hat(Omega)): the least-squares geodesic is the path itself.
+    inertia_tensor = jnp.array([[1.3, 0.1, 0.0], [0.1, 0.9, 0.05], [0.0, 0.05, 0.7]])
+    omega, dt = np.array([0.4, -0.9, 0.6]), 0.07
+    start = ScipyRotation.random(random_state=count)
+    path = [(start * ScipyRotation.from_rotvec(j * dt * omega)).as_matrix() for j in range(count)]
+    state = model.initial_state_from_encodings(jnp.asarray(np.stack(path)), inertia_tensor, dt)
+    np.testing.assert_allclose(state.q, start.as_quat(scalar_first=True) * np.sign(start.as_quat()[3]), atol=1e-12)
+    np.testing.assert_allclose(state.pi, np.asarray(inertia_tensor) @ omega, atol=1e-12)
+
+
+def test_the_k_frame_initial_state_is_the_least_squares_line_through_the_tangent_space(x64):
+    # Against numpy's least squares on scipy's rotation vectors, for rotations off any geodesic.
+    rng = np.random.default_rng(0)
+    count, dt = 5, 0.5
+    start = ScipyRotation.random(random_state=1)
+    path = [start * ScipyRotation.from_rotvec(j * dt * np.array([0.3, 0.2, -0.5]) + 0.05 * rng.normal(size=3))
+            for j in range(count)]  # fmt: skip
+    tangent = np.stack([(path[0].inv() * r).as_rotvec() for r in path])
+    design = np.stack([np.ones(count), np.arange(count)], axis=1)
+    (offset, slope), *_ = np.linalg.lstsq(design, tangent, rcond=None)
+    expected_q = (path[0] * ScipyRotation.from_rotvec(offset)).as_quat(scalar_first=True)
+    state = model.initial_state_from_encodings(jnp.asarray(np.stack([r.as_matrix() for r in path])), jnp.eye(3), dt)
+    np.testing.assert_allclose(state.q, expected_q * np.sign(expected_q[0]), atol=1e-12)
+    np.testing.assert_allclose(state.pi, slope / dt, atol=1e-12)
+    # Batched over leading axes, and the paper's two-frame state at k = 2.
+    rotations = jnp.asarray(np.stack([[r.as_matrix() for r in path]] * 2))
+    batched = model.initial_state_from_encodings(rotations, jnp.eye(3), dt)
+    np.testing.assert_allclose(batched.pi, np.stack([state.pi] * 2), atol=1e-12)
+    two = model.initial_state_from_encodings(rotations[:, :2], jnp.eye(3), dt)
+    paper = model.initial_state(rotations[:, 0], rotations[:, 1], jnp.eye(3), dt)
+    np.testing.assert_array_equal(two.pi, paper.pi)
+    np.testing.assert_array_equal(two.q, paper.q)
+
+
+def test_the_k_frame_rate_has_the_least_squares_variance(x64):
+    # Independent errors of s rad on each rotation: the rate's variance is 12 s^2 / (k (k^2 - 1) dt^2)
+    # (2 s^2 / dt^2 for the paper's two frames); 4000 draws put the sample within 10 %.
+    rng = np.random.default_rng(3)
+    draws, noise, dt = 4000, 0.01, 1.0
+    omega = np.array([0.05, 0.02, -0.04])
+    for count in (2, 5):
+        clean = ScipyRotation.from_rotvec(np.arange(count)[:, None] * dt * omega)
+        noisy = np.stack([
+            (clean * ScipyRotation.from_rotvec(noise * rng.normal(size=(count, 3)))).as_matrix() for _ in range(draws)
+        ])  # fmt: skip
+        rates = np.asarray(model.initial_state_from_encodings(jnp.asarray(noisy), jnp.eye(3), dt).pi)
+        expected = 12 * noise**2 / (count * (count**2 - 1) * dt**2)
+        np.testing.assert_allclose(rates.var(axis=0), expected, rtol=0.1)
+        np.testing.assert_allclose(rates.mean(axis=0), omega, atol=4 * np.sqrt(expected / draws))
+
+
+def test_the_k_frame_initial_state_drives_the_windows():
+    spec = model.ModelSpec(initial_state_frames=4)
+    variables = model.init_variables(spec, key=jax.random.key(0))
+    frames = jax.random.uniform(jax.random.key(1), (2, 5, 28, 28, 3))
+    prediction, _ = model.predict_windows(spec, variables, frames, train=False)
+    inertia_tensor = inertia.spd_from_params(variables["params"]["inertia"])
+    start = model.initial_state_from_encodings(prediction.encoded_rotations[:, :4], inertia_tensor, 1e-3)
+    np.testing.assert_allclose(prediction.predicted_momenta[:, 0], start.pi, rtol=1e-5, atol=1e-3)
+    with pytest.raises(ValueError, match=r"windows need at least 5 frames \(0 of encoder context, 4 to condition"):
+        model.predict_windows(spec, variables, frames[:, :4], train=False)
+    with pytest.raises(ValueError, match="initial_state_frames=3 needs dynamics='lie_poisson'"):
+        model.ModelSpec(initial_state_frames=3, dynamics="lstm")
+    with pytest.raises(ValueError, match="initial_state_frames must be an integer of at least 2"):
+        model.ModelSpec(initial_state_frames=1)
+
+
 def test_losses_equal_hand_computed_values():
     images = jnp.zeros((1, 2, 2, 2, 3)).at[0, 1].set(0.5)
     reconstructions = jnp.zeros_like(images)

@@ -111,6 +111,7 @@ def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_pat
         ("model.encoder_context", 0, "must be a positive integer"),
         # Frames 7 and 8 condition the rollout scored from frame 9: 9 frames of context would reach frame 9.
         ("model.encoder_context", 9, r"\(9\) needs 10 frames before the first scored one"),
+        ("model.initial_state_frames", 1, "must be an integer of at least 2"),
     ],
 )
 def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_path, field, value, message):
@@ -193,6 +194,22 @@ def test_an_encoder_context_reaching_a_scored_frame_is_refused_for_each_method(t
     with pytest.raises(ValueError, match=r"encoder_context \(2\) needs 10 frames .*dynamics='lstm'"):
         train.validate_config(make_config(tiny_dataset, model__dynamics="lstm", model__encoder_context=2))
     train.validate_config(make_config(tiny_dataset, model__dynamics="neural_ode", model__encoder_context=9))
+
+
+def test_an_initial_state_of_more_frames_than_the_windows_or_the_protocol_give_is_refused(tiny_dataset, tmp_path):
+    with pytest.raises(ValueError, match=r"^config\.training\.seq_len: a window of 4 frames is too short for "
+                       r"config\.model\.initial_state_frames=5; windows need at least 6"):  # fmt: skip
+        train.train_and_evaluate(
+            make_config(tiny_dataset, training__seq_len=4, model__initial_state_frames=5), tmp_path
+        )
+    assert not (tmp_path / "checkpoints").exists()
+    # Frames 9 - 6 .. 8 condition with 6 frames and 4 of encoder context: frame 0 - 1 does not exist.
+    with pytest.raises(ValueError, match=r"encoder_context \(5\) with config\.model\.initial_state_frames=6 needs "
+                       r"10 frames before the first scored one"):  # fmt: skip
+        train.validate_config(make_config(tiny_dataset, model__encoder_context=5, model__initial_state_frames=6))
+    train.validate_config(make_config(tiny_dataset, model__encoder_context=5, model__initial_state_frames=5))
+    with pytest.raises(ValueError, match=r"initial_state_frames=3 needs config\.model\.dynamics='lie_poisson'"):
+        train.validate_config(make_config(tiny_dataset, model__dynamics="lstm", model__initial_state_frames=3))
 
 
 def test_a_window_longer_than_the_trajectories_names_seq_len(tiny_dataset, tmp_path):
