@@ -9,9 +9,9 @@ A method conditions on the frames just before them and on nothing else:
   ``pi_0 = J log(R_{first-2}^T R_{first-1}) / dt`` at frame ``first - 2``, rolled out
   ``horizon + 1`` frames; the states of frames ``first ..`` are decoded. With an
   initial state of ``k`` frames (`so3jax.model.ModelSpec.initial_state_frames`) it
-  conditions on ``first - k .. first - 1``, and the state at ``first - k`` is the
-  least-squares geodesic through their encodings, rolled out ``horizon + k - 1``
-  frames (`so3jax.model.initial_state_from_encodings`); an encoder
+  conditions on ``first - k .. first - 1``: the state at ``first - k`` is fitted to
+  their encodings (`so3jax.model.initial_state_from_encodings`) and rolled out
+  ``horizon + k - 1`` frames; an encoder
   with a context of ``k`` frames (`so3jax.model.ModelSpec.encoder_context`) also reads
   the ``k - 1`` frames before each (`conditioning_frames`);
 - the LSTM on 9 frames, ``first - 9 .. first - 1``, then recursively on its own output;
@@ -136,8 +136,9 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
     if spec.dynamics == "lie_poisson":
         inertia_tensor = inertia.spd_from_params(params["inertia"])
         start = model.initial_state_from_encodings(
-            encoded[frame_of(first - k) : frame_of(first)], inertia_tensor, spec.frame_dt
-        )
+            encoded[frame_of(first - k) : frame_of(first)], inertia_tensor, spec.frame_dt,
+            solver=spec.solver, substeps=spec.rk4_substeps,
+        )  # fmt: skip
         states = dynamics.rollout(
             start.q,
             start.pi,

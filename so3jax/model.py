@@ -9,8 +9,9 @@ For a window of ``tau`` frames ``I_0 .. I_{tau-1}``:
    of their own (``windows`` are then ``(B, k - 1 + tau, H, W, 3)``);
 2. the initial state comes from the first two encodings: ``q_0 = quat(R_enc_0)``,
    ``Omega_0 = log(R_enc_0^T R_enc_1) / dt`` and ``pi_0 = J Omega_0`` (the paper's); or,
-   with ``ModelSpec.initial_state_frames = k > 2``, from the least-squares geodesic
-   through the first ``k`` encodings (`initial_state_from_encodings`);
+   with ``ModelSpec.initial_state_frames = k > 2``, from the least-squares line through
+   the first ``k`` encodings in the tangent space, taken at their centre and rolled back
+   to frame 0 with ``J`` (`initial_state_from_encodings`);
 3. ``(q, pi)`` is rolled out ``tau - 1`` frames with the learned ``J^-1``;
 4. each predicted rotation ``R_hat_t`` (``t >= 1``) is decoded from its own
    ``s2s2_from_rotation`` alone, and every encoding is decoded for the autoencoder term.
@@ -31,6 +32,7 @@ ground-truth frame of the same step (BUILD_NOTES.md, "The paper's errata").
 """
 
 import dataclasses
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -369,36 +371,38 @@ def initial_state(rotation_0, rotation_1, inertia_tensor, frame_dt: float) -> dy
     return dynamics.RigidBodyState(q=so3.rotation_to_quaternion(rotation_0), pi=omega @ inertia_tensor.T)
 
 
-def geodesic_fit_weights(count: int) -> tuple[np.ndarray, np.ndarray]:
-    """The least-squares line ``x_j ~ a + j b`` through ``count`` points, as weights.
-
-    Returns:
-      ``(alpha, beta)``, each ``(count,)``: ``a = sum_j alpha_j x_j`` and ``b = sum_j beta_j x_j``.
-    """
-    steps = np.arange(count, dtype=np.float64)
-    centred = steps - steps.mean()
-    beta = centred / np.sum(centred**2)
-    return 1.0 / count - steps.mean() * beta, beta
+def slope_weights(count: int) -> np.ndarray:
+    """``(count,)`` weights ``w`` of the least-squares slope ``b = sum_j w_j x_j`` of a line ``x_j ~ a + j b``."""
+    centred = np.arange(count, dtype=np.float64) - (count - 1) / 2
+    return centred / np.sum(centred**2)
 
 
-def initial_state_from_encodings(rotations, inertia_tensor, frame_dt: float) -> dynamics.RigidBodyState:
-    """``(q_0, pi_0)`` at the first of ``k`` consecutive rotations: a least-squares geodesic.
+def initial_state_from_encodings(
+    rotations, inertia_tensor, frame_dt: float, *, solver: str = "rk4", substeps: int = 1
+) -> dynamics.RigidBodyState:
+    """``(q_0, pi_0)`` at the first of ``k`` consecutive rotations, from all ``k``.
 
-    The rotations are written in the tangent space of the first, ``x_j = log(R_0^T R_j)``,
-    and a line ``x_j = a + j b`` is fitted by least squares; the state is the line's start,
-    ``q_0 = quat(R_0 exp(a))``, with the body rate ``Omega = b / dt`` and ``pi_0 = J Omega``.
-    On a path of constant body rate, ``R_j = R_0 exp(j dt hat(Omega))``, this is exact; for
-    ``k = 2`` it is `initial_state` (the paper's). With independent errors of variance
-    ``s^2`` on each rotation, the rate's variance falls from ``2 s^2 / dt^2`` to
-    ``12 s^2 / (k (k^2 - 1) dt^2)`` (a twentieth at ``k = 5``), and the start's from ``s^2``
-    to ``2 (2k - 1) s^2 / (k (k + 1))``. The line is first order in the tangent space:
-    its error is of the order of the errors times the angle turned across the ``k``
-    frames, and of the rate's change over them (the rate is the one of the middle frames).
+    ``k = 2`` is the paper's `initial_state`. For ``k > 2`` the rotations are written in
+    the tangent space of the first, ``x_j = log(R_0^T R_j)``, and a line ``x_j = a + j b``
+    is fitted by least squares. The line passes through the mean of the ``x_j`` at the
+    window's centre ``c = (k - 1) / 2``, where its slope is the body rate to second order
+    (attached to the first frame, a noise-free Euler top's rate is off by ``~c`` frames
+    of its change: 11 % at ``k = 5`` and the datasets' speeds, against 0.6 % at the
+    centre). So the state is taken at the centre, ``R_c = R_0 exp(mean_j x_j)`` with
+    ``pi_c = J b / dt``, and rolled back to the first frame with ``J`` (the Lie-Poisson
+    equations are reversible: ``(q, pi)`` back by ``t`` is ``(q, -pi)`` forward by ``t``,
+    with the momentum negated again). On a path of constant body rate, ``R_j = R_0 exp(j
+    dt hat(Omega))``, a solution for an isotropic ``J`` or a spin about a principal axis,
+    this is the path itself. With independent errors of variance ``s^2`` on each rotation,
+    the rate's variance is ``12 s^2 / (k (k^2 - 1) dt^2)`` against the paper's ``2 s^2 /
+    dt^2`` (a twentieth at ``k = 5``), and the centre's ``s^2 / k``.
 
     Args:
       rotations: ``(..., k, 3, 3)`` consecutive rotations, ``k >= 2``.
       inertia_tensor: ``(3, 3)`` ``J``.
       frame_dt: time between the frames.
+      solver: `so3jax.dynamics.rollout` solver of the roll back.
+      substeps: RK4 steps a frame of the roll back.
 
     Returns:
       The state at the first of the rotations.
@@ -406,13 +410,22 @@ def initial_state_from_encodings(rotations, inertia_tensor, frame_dt: float) -> 
     count = rotations.shape[-3]
     if count == 2:
         return initial_state(rotations[..., 0, :, :], rotations[..., 1, :, :], inertia_tensor, frame_dt)
-    first = rotations[..., :1, :, :]
-    tangent = so3.log(jnp.swapaxes(first, -1, -2) @ rotations)  # (..., k, 3); x_0 = 0
-    alpha, beta = (jnp.asarray(w, rotations.dtype) for w in geodesic_fit_weights(count))
-    offset = jnp.einsum("j,...jc->...c", alpha, tangent)
-    omega = jnp.einsum("j,...jc->...c", beta, tangent) / frame_dt
-    start = first[..., 0, :, :] @ so3.exp(offset)
-    return dynamics.RigidBodyState(q=so3.rotation_to_quaternion(start), pi=omega @ inertia_tensor.T)
+    leading = rotations.shape[:-3]
+    rotations = rotations.reshape(-1, count, 3, 3)
+    first = rotations[:, 0]
+    tangent = so3.log(jnp.swapaxes(first, -1, -2)[:, None] @ rotations)  # (n, k, 3); x_0 = 0
+    weights = jnp.asarray(slope_weights(count), rotations.dtype)
+    rate = jnp.einsum("j,njc->nc", weights, tangent) / frame_dt
+    centre = first @ so3.exp(tangent.mean(axis=1))
+    half = (count - 1) / 2
+    back = jax.vmap(
+        lambda q, pi: dynamics.rollout(
+            q, -pi, jnp.linalg.inv(inertia_tensor), half * frame_dt, 1,
+            solver=solver, substeps=math.ceil(substeps * half) if solver == "rk4" else 1,
+        )
+    )(so3.rotation_to_quaternion(centre), rate @ inertia_tensor.T)  # fmt: skip
+    q, pi = back.q[:, -1], -back.pi[:, -1]
+    return dynamics.RigidBodyState(q=q.reshape(*leading, 4), pi=pi.reshape(*leading, 3))
 
 
 def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, train: bool):
@@ -447,7 +460,10 @@ def predict_windows(spec: ModelSpec, variables: Variables, windows: Windows, *, 
         inertia_tensor = inertia.spd_from_params(params["inertia"])
         inverse_inertia = jnp.linalg.inv(inertia_tensor)
         omegas = so3.angular_velocity(encoded[:, :-1], encoded[:, 1:], spec.frame_dt)
-        start = initial_state_from_encodings(encoded[:, : spec.initial_state_frames], inertia_tensor, spec.frame_dt)
+        start = initial_state_from_encodings(
+            encoded[:, : spec.initial_state_frames], inertia_tensor, spec.frame_dt,
+            solver=spec.solver, substeps=spec.rk4_substeps,
+        )  # fmt: skip
         rollout = jax.vmap(
             lambda q, pi: dynamics.rollout(
                 q, pi, inverse_inertia, spec.frame_dt, tau - 1, solver=spec.solver, substeps=spec.rk4_substeps

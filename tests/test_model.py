@@ -107,20 +107,31 @@ def test_initial_state_of_true_rotations_recovers_true_momentum(x64):
         np.testing.assert_allclose(estimate, midpoint_pi, atol=1e-3 * 50)
 
 
-@pytest.mark.parametrize("count", [3, 5])
-def test_the_k_frame_initial_state_is_exact_on_a_constant_body_rate(x64, count):
-    # R_j = R_0 exp(j dt hat(Omega)): the least-squares geodesic is the path itself.
-    inertia_tensor = jnp.array([[1.3, 0.1, 0.0], [0.1, 0.9, 0.05], [0.0, 0.05, 0.7]])
-    omega, dt = np.array([0.4, -0.9, 0.6]), 0.07
+def _same_rotation(q_a, q_b, atol):
+    np.testing.assert_allclose(so3.quaternion_to_rotation(q_a), so3.quaternion_to_rotation(q_b), atol=atol)
+
+
+@pytest.mark.parametrize(
+    ("count", "inertia_tensor", "omega"),
+    [
+        (3, 1.3 * np.eye(3), np.array([0.4, -0.9, 0.6])),  # isotropic: every body rate stays constant
+        (5, 1.3 * np.eye(3), np.array([0.4, -0.9, 0.6])),
+        (5, np.diag([0.5, 1.1, 1.4]), np.array([0.0, 1.2, 0.0])),  # a spin about a principal axis
+    ],
+)
+def test_the_k_frame_initial_state_is_exact_on_a_constant_body_rate(x64, count, inertia_tensor, omega):
+    # R_j = R_0 exp(j dt hat(Omega)), a solution of Euler's equations here: the fit is the path itself.
+    dt = 0.07
     start = ScipyRotation.random(random_state=count)
     path = [(start * ScipyRotation.from_rotvec(j * dt * omega)).as_matrix() for j in range(count)]
-    state = model.initial_state_from_encodings(jnp.asarray(np.stack(path)), inertia_tensor, dt)
-    np.testing.assert_allclose(state.q, start.as_quat(scalar_first=True) * np.sign(start.as_quat()[3]), atol=1e-12)
-    np.testing.assert_allclose(state.pi, np.asarray(inertia_tensor) @ omega, atol=1e-12)
+    state = model.initial_state_from_encodings(jnp.asarray(np.stack(path)), jnp.asarray(inertia_tensor), dt, substeps=8)
+    _same_rotation(state.q, start.as_quat(scalar_first=True), atol=1e-10)
+    np.testing.assert_allclose(state.pi, inertia_tensor @ omega, atol=1e-10)
 
 
 def test_the_k_frame_initial_state_is_the_least_squares_line_through_the_tangent_space(x64):
-    # Against numpy's least squares on scipy's rotation vectors, for rotations off any geodesic.
+    # Against numpy's least squares on scipy's rotation vectors, for rotations off any
+    # geodesic; J = I keeps the rate constant, so the roll back from the centre is exp(-c b).
     rng = np.random.default_rng(0)
     count, dt = 5, 0.5
     start = ScipyRotation.random(random_state=1)
@@ -128,19 +139,42 @@ def test_the_k_frame_initial_state_is_the_least_squares_line_through_the_tangent
             for j in range(count)]  # fmt: skip
     tangent = np.stack([(path[0].inv() * r).as_rotvec() for r in path])
     design = np.stack([np.ones(count), np.arange(count)], axis=1)
-    (offset, slope), *_ = np.linalg.lstsq(design, tangent, rcond=None)
-    expected_q = (path[0] * ScipyRotation.from_rotvec(offset)).as_quat(scalar_first=True)
-    state = model.initial_state_from_encodings(jnp.asarray(np.stack([r.as_matrix() for r in path])), jnp.eye(3), dt)
-    np.testing.assert_allclose(state.q, expected_q * np.sign(expected_q[0]), atol=1e-12)
-    np.testing.assert_allclose(state.pi, slope / dt, atol=1e-12)
+    (_, slope), *_ = np.linalg.lstsq(design, tangent, rcond=None)
+    centre = path[0] * ScipyRotation.from_rotvec(tangent.mean(axis=0))
+    expected = centre * ScipyRotation.from_rotvec(-(count - 1) / 2 * slope)
+    rotations = np.stack([r.as_matrix() for r in path])
+    state = model.initial_state_from_encodings(jnp.asarray(rotations), jnp.eye(3), dt, substeps=16)
+    _same_rotation(state.q, expected.as_quat(scalar_first=True), atol=1e-8)  # RK4's error
+    np.testing.assert_allclose(state.pi, slope / dt, atol=1e-10)
     # Batched over leading axes, and the paper's two-frame state at k = 2.
-    rotations = jnp.asarray(np.stack([[r.as_matrix() for r in path]] * 2))
-    batched = model.initial_state_from_encodings(rotations, jnp.eye(3), dt)
+    batched = model.initial_state_from_encodings(jnp.asarray(np.stack([rotations] * 2)), jnp.eye(3), dt, substeps=16)
     np.testing.assert_allclose(batched.pi, np.stack([state.pi] * 2), atol=1e-12)
-    two = model.initial_state_from_encodings(rotations[:, :2], jnp.eye(3), dt)
-    paper = model.initial_state(rotations[:, 0], rotations[:, 1], jnp.eye(3), dt)
+    np.testing.assert_allclose(batched.q, np.stack([state.q] * 2), atol=1e-12)
+    two = model.initial_state_from_encodings(jnp.asarray(rotations[:2]), jnp.eye(3), dt)
+    paper = model.initial_state(jnp.asarray(rotations[0]), jnp.asarray(rotations[1]), jnp.eye(3), dt)
     np.testing.assert_array_equal(two.pi, paper.pi)
     np.testing.assert_array_equal(two.q, paper.q)
+
+
+def test_the_k_frame_initial_state_recovers_an_euler_tops_momentum(x64):
+    # A noise-free torque-free rollout of an asymmetric J (float64 Tsit5): the centred fit,
+    # rolled back with J, finds pi_0 within 1 % at k = 5; the paper's two-frame state, whose
+    # midpoint rate is attached to frame 0, is off by more than 2 %.
+    inertia_tensor = np.diag([0.357, 1.209, 1.431])  # the prism's normalised moments, x3
+    q0 = jnp.asarray(ScipyRotation.random(random_state=0).as_quat(scalar_first=True))
+    pi0 = jnp.asarray(inertia_tensor @ np.array([0.075, 0.06, -0.045]))
+    truth = dynamics.rollout(q0, pi0, jnp.asarray(np.linalg.inv(inertia_tensor)), 1.0, 6, solver="tsit5",
+                             rtol=1e-12, atol=1e-12)  # fmt: skip
+    rotations = so3.quaternion_to_rotation(truth.q)
+
+    def error(count):
+        state = model.initial_state_from_encodings(rotations[:count], jnp.asarray(inertia_tensor), 1.0, substeps=8)
+        return float(jnp.linalg.norm(state.pi - pi0) / jnp.linalg.norm(pi0)), state
+
+    assert error(2)[0] > 0.02
+    relative, state = error(5)
+    assert relative < 0.01
+    _same_rotation(state.q, truth.q[0], atol=5e-3)
 
 
 def test_the_k_frame_rate_has_the_least_squares_variance(x64):
@@ -167,6 +201,7 @@ def test_the_k_frame_initial_state_drives_the_windows():
     prediction, _ = model.predict_windows(spec, variables, frames, train=False)
     inertia_tensor = inertia.spd_from_params(variables["params"]["inertia"])
     start = model.initial_state_from_encodings(prediction.encoded_rotations[:, :4], inertia_tensor, 1e-3)
+    # (isotropic J at initialisation: the roll back keeps the fitted rate)
     np.testing.assert_allclose(prediction.predicted_momenta[:, 0], start.pi, rtol=1e-5, atol=1e-3)
     with pytest.raises(ValueError, match=r"windows need at least 5 frames \(0 of encoder context, 4 to condition"):
         model.predict_windows(spec, variables, frames[:, :4], train=False)
