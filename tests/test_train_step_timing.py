@@ -13,8 +13,9 @@ def _host(tree):
 
 def test_the_pose_config_step_holds_the_encoder_and_j_and_trains_the_decoder():
     config = pose.get_config()
-    # Three frames predicted, after the encoder's leading context frames.
-    frames = 3 + config.model.encoder_context - 1
+    # The fewest frames the initial state and one prediction need, after the encoder's
+    # leading context frames.
+    frames = config.model.initial_state_frames + 1 + config.model.encoder_context - 1
     windows = np.random.default_rng(0).uniform(size=(2, frames, 28, 28, 3)).astype(np.float32)
     timed = CompiledTrainStep.from_config(config, jax.numpy.asarray(windows))
     assert timed.recipe.hold_encoder and timed.recipe.hold_dynamics

@@ -49,6 +49,11 @@ def get_config(preset: str = "uniform_prism"):
     # within 0.2 and floor lower on all three, 30-step MSE lower on two and 0.4 % higher on
     # the nu prism; BUILD_NOTES.md, "The encoder relabels its own trajectories").
     config.pose_init.relabel_rounds = 1
+    # The rollout's initial state fitted to the last five encodings (so3jax/model.py), in
+    # the fine-tuning and the evaluation. Chosen on validation (uniform prism: 30-step MSE
+    # 22.53 against 31.04 with the paper's two frames, floor 6.11 against 6.23;
+    # BUILD_NOTES.md, "An initial state from five encodings").
+    config.model.initial_state_frames = 5
     config.optimizer.learning_rate_networks = 3e-4
     config.optimizer.learning_rate_dynamics = 3e-4
     config.optimizer.lr_warmup_steps = 100
