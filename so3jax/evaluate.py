@@ -11,9 +11,9 @@ A method conditions on the frames just before them and on nothing else:
   initial state of ``k`` frames (`so3jax.model.ModelSpec.initial_state_frames`) it
   conditions on ``first - k .. first - 1``: the state at ``first - k`` is fitted to
   their encodings (`so3jax.model.initial_state_from_encodings`) and rolled out
-  ``horizon + k - 1`` frames; an encoder
-  with a context of ``k`` frames (`so3jax.model.ModelSpec.encoder_context`) also reads
-  the ``k - 1`` frames before each (`conditioning_frames`);
+  ``horizon + k - 1`` frames; an encoder with a context of ``m`` frames
+  (`so3jax.model.ModelSpec.encoder_context`) also reads the ``m - 1`` frames before
+  each (`conditioning_frames`);
 - the LSTM on 9 frames, ``first - 9 .. first - 1``, then recursively on its own output;
 - the Neural ODE on 1 frame, ``first - 1``, integrated ``horizon`` frames;
 - reference rows: "repeat last frame" answers frame ``first - 1`` at every scored step,
