@@ -121,10 +121,20 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"config.model.rk4_substeps must be a positive integer, got {substeps!r}")
     if substeps != 1 and config.model.solver != "rk4":
         raise ValueError(f"config.model.rk4_substeps applies to config.model.solver='rk4', got {config.model.solver!r}")
-    if config.training.seq_len < 3:
+    state_frames = config.model.get("initial_state_frames", 2)
+    if not (isinstance(state_frames, int) and state_frames >= 2):
+        raise ValueError(f"config.model.initial_state_frames must be an integer of at least 2, got {state_frames!r}")
+    if state_frames != 2 and config.model.dynamics != "lie_poisson":
         raise ValueError(
-            f"config.training.seq_len must be at least 3 (2 frames condition, 1 is predicted), got {config.training.seq_len}"
+            f"config.model.initial_state_frames={state_frames} needs config.model.dynamics='lie_poisson' "
+            f"(the baselines have no rigid-body state), got {config.model.dynamics!r}"
         )
+    if config.training.seq_len < state_frames + 1:
+        raise ValueError(
+            f"config.training.seq_len must be at least {state_frames + 1} ({state_frames} frames condition, 1 is "
+            f"predicted), got {config.training.seq_len}"
+        )
+    windows.parse_curriculum(config.recipe.seq_len_curriculum, config.training.seq_len, conditioning=state_frames)
     num_steps = config.training.num_steps
     if not (num_steps > 0 or num_steps == -1):
         raise ValueError(
@@ -158,14 +168,6 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
         raise ValueError(
             "config.model.unpool_with_ground_truth_indices needs config.model.encoder_context=1, got "
             f"{context} (the leak unpools one frame's pools)"
-        )
-    state_frames = config.model.get("initial_state_frames", 2)
-    if not (isinstance(state_frames, int) and state_frames >= 2):
-        raise ValueError(f"config.model.initial_state_frames must be an integer of at least 2, got {state_frames!r}")
-    if state_frames != 2 and config.model.dynamics != "lie_poisson":
-        raise ValueError(
-            f"config.model.initial_state_frames={state_frames} needs config.model.dynamics='lie_poisson' "
-            f"(the baselines have no rigid-body state), got {config.model.dynamics!r}"
         )
     # The method's conditioning frames and the encoder's context before each (so3jax.evaluate).
     method_frames = evaluate.method_frames(config.model.dynamics, state_frames)
@@ -363,20 +365,15 @@ def train_and_evaluate(
         seed=config.seed,
     )
     training = config.training
-    stages = windows.parse_curriculum(config.recipe.seq_len_curriculum, training.seq_len)
+    state_frames = int(config.model.get("initial_state_frames", 2))
+    stages = windows.parse_curriculum(config.recipe.seq_len_curriculum, training.seq_len, conditioning=state_frames)
     if len(stages) > 1 and training.num_steps <= 0:
         raise ValueError("config.recipe.seq_len_curriculum needs config.training.num_steps > 0 (not epochs)")
     # A window also carries the encoder's leading context frames (so3jax.model.predict_windows).
     context = int(config.model.get("encoder_context", 1)) - 1
-    state_frames = int(config.model.get("initial_state_frames", 2))
     for _, length in stages:
-        field = "config.recipe.seq_len_curriculum" if len(stages) > 1 else "config.training.seq_len"
-        if length < state_frames + 1:
-            raise ValueError(
-                f"{field}: a window of {length} frames is too short for config.model.initial_state_frames="
-                f"{state_frames}; windows need at least {state_frames + 1} ({state_frames} to condition, 1 to predict)"
-            )
         if length + context > num_frames:
+            field = "config.recipe.seq_len_curriculum" if len(stages) > 1 else "config.training.seq_len"
             with_context = f" and {context} of encoder context" if context else ""
             raise ValueError(
                 f"{field}: a window of {length} frames{with_context} is longer than the {num_frames} frames of each "

@@ -104,7 +104,9 @@ class WindowOrder:
         return np.stack(divmod(flat, self.windows_per_trajectory), axis=-1).astype(np.int32)
 
 
-def parse_curriculum(text: str, seq_len: int, field: str = "config.recipe.seq_len_curriculum") -> tuple:
+def parse_curriculum(
+    text: str, seq_len: int, field: str = "config.recipe.seq_len_curriculum", *, conditioning: int = 2
+) -> tuple:
     """``"0:5,1500:10"`` -> ``((0, 5), (1500, 10))``: windows of 5 frames from step 0, 10 from 1500.
 
     Args:
@@ -112,6 +114,8 @@ def parse_curriculum(text: str, seq_len: int, field: str = "config.recipe.seq_le
         for one stage of ``seq_len`` frames.
       seq_len: the window length without a curriculum.
       field: the config field, for error messages.
+      conditioning: frames a window's initial state reads (``ModelSpec.initial_state_frames``);
+        every stage needs one more to predict.
 
     Returns:
       ``((start_step, seq_len), ...)``, start steps strictly increasing from 0.
@@ -127,8 +131,10 @@ def parse_curriculum(text: str, seq_len: int, field: str = "config.recipe.seq_le
             start, length = (int(part) for part in item.split(":"))
         except ValueError:
             raise ValueError(f"{field}: {item!r} is not 'start_step:seq_len' (e.g. '0:5,1500:10')") from None
-        if length < 3:
-            raise ValueError(f"{field}: seq_len {length} is below 3 (2 frames condition, 1 is predicted)")
+        if length < conditioning + 1:
+            raise ValueError(
+                f"{field}: seq_len {length} is below {conditioning + 1} ({conditioning} frames condition, 1 is predicted)"
+            )
         stages.append((start, length))
     starts = [start for start, _ in stages]
     if starts[0] != 0 or any(b <= a for a, b in zip(starts, starts[1:], strict=False)):

@@ -197,17 +197,25 @@ def test_an_encoder_context_reaching_a_scored_frame_is_refused_for_each_method(t
 
 
 def test_an_initial_state_of_more_frames_than_the_windows_or_the_protocol_give_is_refused(tiny_dataset, tmp_path):
-    with pytest.raises(ValueError, match=r"^config\.training\.seq_len: a window of 4 frames is too short for "
-                       r"config\.model\.initial_state_frames=5; windows need at least 6"):  # fmt: skip
+    with pytest.raises(ValueError, match=r"^config\.training\.seq_len must be at least 6 \(5 frames condition"):
         train.train_and_evaluate(
             make_config(tiny_dataset, training__seq_len=4, model__initial_state_frames=5), tmp_path
         )
     assert not (tmp_path / "checkpoints").exists()
+    curriculum = dict(
+        training__num_steps=8, training__seq_len=8, recipe__seq_len_curriculum="0:4,4:8", model__initial_state_frames=4
+    )
+    with pytest.raises(ValueError, match=r"^config\.recipe\.seq_len_curriculum: seq_len 4 is below 5 \(4 frames"):
+        train.validate_config(make_config(tiny_dataset, **curriculum))
     # Frames 9 - 6 .. 8 condition with 6 frames and 4 of encoder context: frame 0 - 1 does not exist.
     with pytest.raises(ValueError, match=r"encoder_context \(5\) with config\.model\.initial_state_frames=6 needs "
                        r"10 frames before the first scored one"):  # fmt: skip
-        train.validate_config(make_config(tiny_dataset, model__encoder_context=5, model__initial_state_frames=6))
-    train.validate_config(make_config(tiny_dataset, model__encoder_context=5, model__initial_state_frames=5))
+        train.validate_config(
+            make_config(tiny_dataset, training__seq_len=8, model__encoder_context=5, model__initial_state_frames=6)
+        )
+    train.validate_config(
+        make_config(tiny_dataset, training__seq_len=8, model__encoder_context=5, model__initial_state_frames=5)
+    )
     with pytest.raises(ValueError, match=r"initial_state_frames=3 needs config\.model\.dynamics='lie_poisson'"):
         train.validate_config(make_config(tiny_dataset, model__dynamics="lstm", model__initial_state_frames=3))
 

@@ -79,7 +79,8 @@ def get_config() -> ml_collections.ConfigDict:
     # Frames the encoder sees for one rotation: the frame and the ones before it, stacked
     # on the channels (1: the paper's one-frame encoder; so3jax/model.py).
     config.model.encoder_context = 1
-    # Encodings the Lie-Poisson initial state is fitted to, a least-squares geodesic
+    # Encodings the Lie-Poisson initial state is fitted to: a least-squares line through
+    # them in the tangent space, taken at their centre and rolled back with J
     # (so3jax/model.py; 2: the paper's pi_0 = J log(R_0^T R_1) / dt). Also the frames the
     # evaluation conditions on (so3jax/evaluate.py).
     config.model.initial_state_frames = 2
