@@ -25,7 +25,20 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from so3jax import alignment, atomic, baselines, data, evaluate, figures, model, splats, train, train_step, windows
+from so3jax import (
+    alignment,
+    atomic,
+    baselines,
+    data,
+    decoder_refit,
+    evaluate,
+    figures,
+    model,
+    splats,
+    train,
+    train_step,
+    windows,
+)
 from so3jax.checkpoints import CheckpointError, RunCheckpoints
 from so3jax.metrics_log import read_metrics
 
@@ -127,6 +140,10 @@ def load_config(workdir: pathlib.Path, defaults: ml_collections.ConfigDict | Non
 def restore_variables(spec: model.ModelSpec, config, workdir: pathlib.Path, checkpoint: str, *, notify=logging.warning):
     """The variables of the newest intact ``"latest"`` checkpoint, or of the ``"best"`` one.
 
+    A finished decoder refit (`so3jax.decoder_refit`) that started from the restored
+    checkpoint replaces its decoder and the decoder's statistics; on any other
+    checkpoint the decoder is the checkpoint's.
+
     Args:
       spec: the model of the run.
       config: its config (the optimiser's shape of the state).
@@ -135,7 +152,8 @@ def restore_variables(spec: model.ModelSpec, config, workdir: pathlib.Path, chec
       notify: receives a line for each damaged checkpoint skipped.
 
     Returns:
-      ``({"params", "batch_stats"}, step)``.
+      ``({"params", "batch_stats"}, step, refit)``: ``refit`` is the applied refit's
+      figures (`so3jax.decoder_refit.finished_report`), or None.
 
     Raises:
       ValueError: no checkpoint restores; the message lists each with its reason and
@@ -162,7 +180,17 @@ def restore_variables(spec: model.ModelSpec, config, workdir: pathlib.Path, chec
         ) from None
     finally:
         checkpoints.close()
-    return {"params": state.params, "batch_stats": state.batch_stats}, int(state.step)
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    refit_dir = pathlib.Path(workdir) / decoder_refit.REFIT_DIR
+    refitted = decoder_refit.apply(refit_dir, variables)
+    if refitted is None:
+        if decoder_refit.finished_report(refit_dir) is not None:
+            notify(
+                f"{refit_dir}: the decoder refit started from another checkpoint than step {int(state.step)}'s; "
+                "its decoder is not used"
+            )
+        return variables, int(state.step), None
+    return refitted, int(state.step), decoder_refit.finished_report(refit_dir)
 
 
 def _training_minutes(records: list[dict]) -> float:
@@ -413,15 +441,17 @@ def _axis_overlays(dataset, encoded, aligned_true, latent, image_size: int):
 PAPER_LATENT_WEIGHTS = {"latent_rotation": 1.0, "latent_momentum": 1.0, "energy": 0.1}
 
 
-def method_label(spec: model.ModelSpec, config) -> str:
+def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
     """A table row's name: the dynamics, the ablation, the departures from the paper, the leak.
 
     The departures named: a decoder other than the mirror, latent-term weights other than
-    the paper's, and a window-length curriculum.
+    the paper's, a context encoder, an initial state from more than two frames, a decoder
+    refit, and a window-length curriculum.
 
     Args:
       spec: the run's model spec.
       config: the run's config.
+      refit_steps: the steps of the decoder refit applied to the evaluated variables (0: none).
 
     Returns:
       The label.
@@ -442,6 +472,8 @@ def method_label(spec: model.ModelSpec, config) -> str:
         variants.append(f"{spec.encoder_context}-frame encoder")
     if spec.initial_state_frames != 2:
         variants.append(f"{spec.initial_state_frames}-frame initial state")
+    if refit_steps > 0:
+        variants.append(f"decoder refit {refit_steps} steps")
     if config.recipe.get("seq_len_curriculum", ""):
         variants.append(f"window curriculum {config.recipe.seq_len_curriculum}")
     if variants:
@@ -495,7 +527,7 @@ def evaluate_workdir(
     spec = train.model_spec_from_config(config, dataset)
     protocol = evaluate.Protocol(int(config.eval.first_scored_frame), int(config.eval.horizon))
     protocol.check(dataset.images.shape[1], evaluate.conditioning_frames(spec))
-    variables, step = restore_variables(spec, config, workdir, checkpoint, notify=notify)
+    variables, step, refit = restore_variables(spec, config, workdir, checkpoint, notify=notify)
     mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
     rows, results, seconds = {}, {}, {}
     for split in ("train", "val", "test"):
@@ -526,7 +558,7 @@ def evaluate_workdir(
     dynamics_params = variables["params"][model.DYNAMICS_PARAMS[spec.dynamics]]
     report = {
         "method": {
-            "label": method_label(spec, config),
+            "label": method_label(spec, config, refit_steps=0 if refit is None else int(refit["steps"])),
             "dynamics": spec.dynamics,
             "without_dynamics_loss": float(config.loss_weights.dyn) == 0.0,
             "leaky_decoder": spec.unpool_with_ground_truth_indices,
@@ -547,6 +579,8 @@ def evaluate_workdir(
         },
         "splits": {name: int(len(index)) for name, index in splits.items()},
         "checkpoint": {"which": checkpoint, "step": step},
+        # The decoder refitted alone after the fine-tuning (so3jax.decoder_refit), if applied.
+        "decoder_refit": None if refit is None else {name: refit[name] for name in ("steps", "seconds", "mse")},
         "budget": {
             "train_steps": step,
             "batch_size": int(config.training.batch_size),

@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 
 from so3jax import (
     data,
+    decoder_refit,
     evaluate,
     inertia,
     model,
@@ -202,6 +203,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             raise ValueError(
                 f"config.pose_init.smoothness_weight must be finite and non-negative, got {config.pose_init.smoothness_weight!r}"
             )
+    decoder_refit_spec_from_config(config)  # its own fields' checks
     size_problem = networks.image_size_problem(config.dataset.generation.image_size, config.model.decoder_kind)
     if size_problem:
         raise ValueError(
@@ -264,6 +266,34 @@ def pose_init_spec_from_config(config: ml_collections.ConfigDict) -> pose_init.P
         relabel_encoder_steps=int(fields.relabel_encoder_steps),
         relabel_learning_rate=float(fields.relabel_learning_rate),
     )  # fmt: skip
+
+
+def decoder_refit_spec_from_config(config: ml_collections.ConfigDict) -> decoder_refit.RefitSpec | None:
+    """The `so3jax.decoder_refit.RefitSpec` of ``config.decoder_refit`` (None: no refit).
+
+    Raises:
+      ValueError: naming the first bad field of ``config.decoder_refit``.
+    """
+    fields = config.get("decoder_refit")
+    if fields is None:
+        return None
+    values = {}
+    for field, name, minimum in (
+        ("steps", "steps", 0),
+        ("batch_size", "batch", 1),
+        ("checkpoint_every", "checkpoint_every", 1),
+    ):
+        value = fields[field]
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= minimum):
+            kind = "a non-negative" if minimum == 0 else "a positive"
+            raise ValueError(f"config.decoder_refit.{field} must be {kind} integer, got {value!r}")
+        values[name] = value
+    rate = fields.learning_rate
+    if not (isinstance(rate, int | float) and math.isfinite(rate) and rate > 0):
+        raise ValueError(f"config.decoder_refit.learning_rate must be finite and positive, got {rate!r}")
+    if values["steps"] == 0:
+        return None
+    return decoder_refit.RefitSpec(learning_rate=float(rate), **values)
 
 
 def recipe_from_config(config: ml_collections.ConfigDict, total_steps: int) -> train_step.Recipe:
@@ -343,8 +373,13 @@ def train_and_evaluate(
       notify: receives the lines a user should read (resume point, skipped checkpoints,
         repaired metrics, warnings about the dataset).
 
+    With ``config.decoder_refit.steps > 0`` the decoder is then refitted alone
+    (`so3jax.decoder_refit`, cached and resumable in ``WORKDIR/decoder_refit``): the
+    checkpoints keep the fine-tuning's state, and `so3jax.report.restore_variables` puts
+    the refitted decoder onto the checkpoint it started from.
+
     Returns:
-      The final train state.
+      The final train state (with the refitted decoder, if any).
     """
     validate_config(config)
     workdir = pathlib.Path(workdir)
@@ -398,6 +433,14 @@ def train_and_evaluate(
         if config.get("pose_init") is not None and config.pose_init.enabled:
             initial_variables = _pose_init_variables(config, spec, dataset, splits, workdir)
         state = _train(spec, recipe, loop, order, dataset, splits, workdir, notify, initial_variables=initial_variables)
+        refit = decoder_refit_spec_from_config(config)
+        if refit is not None:
+            variables, _ = decoder_refit.refit_decoder(
+                refit, spec, {"params": state.params, "batch_stats": state.batch_stats}, dataset.images[splits["train"]],
+                key=jax.random.fold_in(jax.random.key(config.seed), 2), cache_dir=workdir / decoder_refit.REFIT_DIR,
+                write=is_chief, show_progress=is_chief, log=logging.warning if is_chief else (lambda line: None),
+            )  # fmt: skip
+            state = state.replace(params=variables["params"], batch_stats=variables["batch_stats"])
         if is_chief:
             report = autoencoder_report(spec, state, dataset, splits)
             (workdir / "autoencoder_report.json").write_text(json.dumps(report, indent=2) + "\n")

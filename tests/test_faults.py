@@ -119,7 +119,7 @@ def test_a_killed_run_resumes_to_the_same_parameters_and_marks_the_first_row(run
     assert "took over the lock of" in output and "which is no longer running" in output
     assert "resumed from step 4 of 8" in output
     assert "dropped 3 records logged after step 4" in output
-    variables, step = _restore(runs["root"] / "resumed", runs["dataset"])
+    variables, step, _ = _restore(runs["root"] / "resumed", runs["dataset"])
     assert step == 8
     chex.assert_trees_all_equal(jax.device_get(variables["params"]), jax.device_get(runs["straight"].params))
     rows = metrics_log.read_metrics(runs["root"] / "resumed" / "metrics.jsonl")
@@ -148,7 +148,7 @@ def test_a_damaged_newest_checkpoint_is_skipped_by_evaluation_and_resume(runs):
         if path.is_file() and path.parent.name == "d":
             path.write_bytes(b"garbage")
     heard = []
-    _, step = _restore(workdir, runs["dataset"], notify=heard.append)
+    _, step, _ = _restore(workdir, runs["dataset"], notify=heard.append)
     assert step == 4 and len(heard) == 1
     assert (
         heard[0].startswith(f"skipped checkpoint {workdir / 'checkpoints' / 'latest' / '8'} (")

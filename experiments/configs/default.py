@@ -147,6 +147,15 @@ def get_config() -> ml_collections.ConfigDict:
     # against 49.3 (BUILD_NOTES.md, "Learning: pose discovery").
     config.pose_init.hold_encoder = True
 
+    # The decoder alone after the fine-tuning, on the reconstruction loss at the encoder's
+    # own rotations of the training frames (so3jax/decoder_refit.py); the encoder and J
+    # stay as they are. 0 steps: none, as in the paper's recipe.
+    config.decoder_refit = ml_collections.ConfigDict()
+    config.decoder_refit.steps = 0
+    config.decoder_refit.batch_size = 64
+    config.decoder_refit.learning_rate = 3e-4  # peak of a cosine decay to 1 % over the steps
+    config.decoder_refit.checkpoint_every = 500
+
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3
     config.optimizer.learning_rate_dynamics = 1e-3  # the paper's learning_rate_dyn

@@ -13,7 +13,7 @@ frame with the four before it) onto the poses and trains the paper's decoder fro
 then regresses the encoder alone for as many steps again; then the encoder relabels every
 trajectory (a rigid-body rollout fitted through its own encodings) and regresses alone
 onto those labels; J starts from the fit; then it fine-tunes the model with the paper's
-losses. Time is measured in frames
+losses, and refits the decoder alone at the encoder's rotations. Time is measured in frames
 (so3jax.model), so J's scale, which images cannot fix, is set to unit trace. Figures and
 times on 2 CPU cores: README.md, "Results".
 """
@@ -38,11 +38,13 @@ def get_config(preset: str = "uniform_prism"):
     # Chosen on validation (uniform prism and nu cube: residual, 30-step MSE and floor all
     # lower than at 6000; BUILD_NOTES.md, "A longer amortisation of the encoder").
     config.pose_init.amortise_steps = 12000
-    # Then 12000 steps of the encoder's regression alone (about 1.6x the joint step's rate):
-    # chosen on validation (uniform prism and nu cube: residual, fraction within 0.2 and
-    # floor lower on both, 30-step MSE 50.51 against 57.32 on the nu cube and 32.95 against
-    # 32.55 on the prism; BUILD_NOTES.md, "The encoder's regression alone").
-    config.pose_init.amortise_encoder_steps = 12000
+    # Then steps of the encoder's regression alone (about 1.6x the joint step's rate).
+    # 12000 were chosen on validation against none (uniform prism and nu cube: residual,
+    # fraction within 0.2 and floor lower on both, 30-step MSE 50.51 against 57.32 on the nu
+    # cube and 32.95 against 32.55 on the prism; BUILD_NOTES.md, "The encoder's regression
+    # alone"); 10000 make room in the 60 minutes for the decoder refit below (BUILD_NOTES.md,
+    # "The decoder refit").
+    config.pose_init.amortise_encoder_steps = 10000
     # Then one round of relabelling: a rigid-body rollout fitted through the encoder's own
     # encodings of every labelled trajectory, and 12000 more steps of the encoder alone on
     # those. Chosen on validation (uniform prism, nu prism and nu cube: residual, fraction
@@ -54,6 +56,11 @@ def get_config(preset: str = "uniform_prism"):
     # 22.53 against 31.04 with the paper's two frames, floor 6.11 against 6.23;
     # BUILD_NOTES.md, "An initial state from five encodings").
     config.model.initial_state_frames = 5
+    # After the fine-tuning, the decoder alone on the encoder's own rotations
+    # (so3jax/decoder_refit.py). Chosen on validation (uniform prism: floor 6.11 -> 4.96 at
+    # 3000 steps, 4.73 at 6000, for a 30-step MSE 1.0 % and 0.8 % higher; BUILD_NOTES.md,
+    # "The decoder refit").
+    config.decoder_refit.steps = 3000
     config.optimizer.learning_rate_networks = 3e-4
     config.optimizer.learning_rate_dynamics = 3e-4
     config.optimizer.lr_warmup_steps = 100

@@ -1,0 +1,174 @@
+"""so3jax.decoder_refit: Adam on the decoder's MSE at the encoder's rotations, its resume, and its use by a run."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation as ScipyRotation
+
+from experiments.configs import test as test_config
+from so3jax import atomic, data, decoder_refit, model, pose_init, report, train
+
+
+@pytest.fixture(scope="module")
+def start():
+    """Model variables and a few 6-frame trajectories of random frames."""
+    spec = model.ModelSpec()
+    variables = jax.device_get(jax.jit(lambda key: model.init_variables(spec, key=key))(jax.random.key(0)))
+    frames = np.random.default_rng(0).integers(0, 256, (3, 6, 28, 28, 3), dtype=np.uint8)
+    return spec, variables, frames
+
+
+def _leaves_equal(a, b) -> bool:
+    return all(jax.tree.leaves(jax.tree.map(lambda x, y: np.array_equal(np.asarray(x), np.asarray(y)), a, b)))
+
+
+def test_the_refit_step_is_adam_s_first_step_on_the_decoder_mse_at_the_given_rotations(start):
+    spec, variables, frames = start
+    rotations = ScipyRotation.random(18, random_state=1).as_matrix().astype(np.float32).reshape(3, 6, 3, 3)
+    refit = decoder_refit.RefitSpec(steps=1, batch=5, learning_rate=1e-3)
+    optimizer, step = decoder_refit.make_refit_step(refit, spec, variables, frames, rotations)
+    decoder = variables["params"]["decoder"]
+    key = jax.random.key(4)
+    moved, _, _, mse = step(decoder, variables["batch_stats"]["decoder"], optimizer.init(decoder), key)
+
+    # The reference: the same draw of frames (uniform over the 18), their MSE, its gradient.
+    index = np.asarray(jax.random.randint(key, (5,), 0, 18))
+    images = frames.reshape(18, 28, 28, 3)[index] / 255.0
+    inputs = rotations.reshape(18, 3, 3)[index]
+
+    def reference(decoder_params):
+        full = {"params": {**variables["params"], "decoder": decoder_params}, "batch_stats": variables["batch_stats"]}
+        decoded, _ = model.decode(spec, full, jnp.asarray(inputs), train=True)
+        return jnp.mean((decoded - images) ** 2)
+
+    np.testing.assert_allclose(mse, jax.jit(reference)(decoder), rtol=1e-5)
+    grads = jax.jit(jax.grad(reference))(decoder)
+    for after, before, grad in zip(
+        jax.tree.leaves(moved), jax.tree.leaves(decoder), jax.tree.leaves(grads), strict=True
+    ):
+        grad = np.asarray(grad, np.float64)
+        clear = np.abs(grad) > 1e-5
+        change = np.asarray(after, np.float64) - np.asarray(before, np.float64)
+        np.testing.assert_allclose(change[clear], -1e-3 * grad[clear] / (np.abs(grad[clear]) + 1e-8), rtol=2e-4)
+
+
+def test_a_refit_lowers_the_floor_moves_the_decoder_alone_and_resumes_to_the_same_result(start, tmp_path, monkeypatch):
+    spec, variables, frames = start
+    refit = decoder_refit.RefitSpec(steps=6, batch=8, learning_rate=3e-3, checkpoint_every=2)
+    key = jax.random.key(1)
+    straight, figures = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=key, cache_dir=tmp_path / "straight", show_progress=False
+    )
+    assert figures["steps"] == 6 and figures["start"] == decoder_refit.fingerprint(variables)
+    assert _leaves_equal(straight["params"]["encoder"], variables["params"]["encoder"])
+    assert _leaves_equal(straight["params"]["inertia"], variables["params"]["inertia"])
+    assert _leaves_equal(straight["batch_stats"]["encoder"], variables["batch_stats"]["encoder"])
+    assert not _leaves_equal(straight["params"]["decoder"], variables["params"]["decoder"])
+
+    # The floor: every frame with its context decoded at its own encoding, before and after.
+    encoded = pose_init.encode_trajectories(spec, variables, frames)
+
+    def floor(candidate):
+        decoded, _ = model.decode(spec, candidate, jnp.asarray(encoded.reshape(-1, 3, 3)))
+        return float(np.mean((np.asarray(decoded) - frames.reshape(-1, 28, 28, 3) / 255.0) ** 2))
+
+    assert floor(straight) < floor(variables)
+
+    # Killed after the step-4 save: the rerun says where it resumes and ends where the straight run did.
+    real_write = atomic.write_bytes
+
+    writes = []
+
+    def write_then_die(path, payload):
+        real_write(path, payload)
+        if path.name == "state.msgpack":
+            writes.append(path)
+            if len(writes) == 2:  # the saves of steps 2 and 4
+                raise KeyboardInterrupt
+
+    monkeypatch.setattr(decoder_refit.atomic, "write_bytes", write_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        decoder_refit.refit_decoder(
+            refit, spec, variables, frames, key=key, cache_dir=tmp_path / "killed", show_progress=False
+        )
+    monkeypatch.setattr(decoder_refit.atomic, "write_bytes", real_write)
+    lines = []
+    resumed, _ = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=key, cache_dir=tmp_path / "killed", show_progress=False, log=lines.append
+    )
+    assert "decoder refit: resumed from step 4 of 6" in lines
+    assert _leaves_equal(resumed, straight)
+    assert not (tmp_path / "killed" / "state.msgpack").exists()  # a finished refit keeps its result only
+
+    # A finished refit is reused as it is; it applies to its start, and to no other variables.
+    again, _ = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=key, cache_dir=tmp_path / "killed", show_progress=False,
+        log=lambda line: pytest.fail(f"the finished refit ran again: {line}"),
+    )  # fmt: skip
+    assert _leaves_equal(again, straight)
+    assert _leaves_equal(decoder_refit.apply(tmp_path / "straight", variables), straight)
+    other = jax.tree.map(np.copy, variables)
+    first_leaf = jax.tree.leaves(other["params"]["encoder"])[0]
+    first_leaf.flat[0] += 1.0
+    assert decoder_refit.apply(tmp_path / "straight", other) is None
+    # Refitting from those other variables starts afresh, saying so.
+    lines = []
+    decoder_refit.refit_decoder(
+        refit, spec, other, frames, key=key, cache_dir=tmp_path / "straight", show_progress=False, log=lines.append
+    )
+    assert any("starting it afresh" in line for line in lines)
+    assert json.loads((tmp_path / "straight" / "report.json").read_text())["settings"]["start"] == (
+        decoder_refit.fingerprint(other)
+    )
+
+
+def test_the_fingerprint_follows_the_values_not_the_dict_order():
+    a = {"x": np.arange(3, dtype=np.float32), "y": {"z": np.ones((2, 2), np.float32)}}
+    b = {"y": {"z": np.ones((2, 2), np.float32)}, "x": np.arange(3, dtype=np.float32)}
+    assert decoder_refit.fingerprint(a) == decoder_refit.fingerprint(b)
+    c = {"x": np.arange(3, dtype=np.float32), "y": {"z": np.full((2, 2), 1.0 + 1e-7, np.float32)}}
+    assert decoder_refit.fingerprint(c) != decoder_refit.fingerprint(a)
+    assert decoder_refit.fingerprint({"x": a["x"].astype(np.float64), "y": a["y"]}) != decoder_refit.fingerprint(a)
+
+
+def test_a_run_refits_its_decoder_and_evaluation_restores_it(tiny_dataset, tmp_path):
+    config = test_config.get_config()
+    with config.unlocked():
+        config.dataset.path = str(tiny_dataset)
+        config.training.num_steps = 2
+        config.decoder_refit.steps = 3
+        config.decoder_refit.batch_size = 4
+    workdir = tmp_path / "run"
+    state = train.train_and_evaluate(config, workdir)
+    spec = train.model_spec_from_config(config, data.load_dataset(tiny_dataset))
+    variables, step, refit = report.restore_variables(spec, config, workdir, "latest", notify=pytest.fail)
+    assert step == 2 and refit["steps"] == 3
+    assert _leaves_equal(variables["params"], jax.device_get(state.params))
+    assert _leaves_equal(variables["batch_stats"], jax.device_get(state.batch_stats))
+    label = report.method_label(spec, config, refit_steps=refit["steps"])
+    assert label.endswith("(decoder refit 3 steps)")
+    # The checkpoint itself keeps the fine-tuning's decoder: the refit is on top of it.
+    (workdir / decoder_refit.REFIT_DIR / "report.json").unlink()
+    plain, _, none = report.restore_variables(spec, config, workdir, "latest", notify=pytest.fail)
+    assert none is None and _leaves_equal(plain["params"]["encoder"], variables["params"]["encoder"])
+    assert not _leaves_equal(plain["params"]["decoder"], variables["params"]["decoder"])
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("steps", -1, "config.decoder_refit.steps must be a non-negative integer, got -1"),
+        ("batch_size", 0, "config.decoder_refit.batch_size must be a positive integer, got 0"),
+        ("checkpoint_every", 0, "config.decoder_refit.checkpoint_every must be a positive integer, got 0"),
+        ("learning_rate", float("nan"), "config.decoder_refit.learning_rate must be finite and positive, got nan"),
+    ],
+)
+def test_bad_refit_settings_are_named_before_work_starts(field, value, message):
+    config = test_config.get_config()
+    with config.unlocked():
+        config.decoder_refit[field] = value
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(".", r"\.")):
+        train.validate_config(config)
