@@ -27,12 +27,13 @@ def get_config():
     # validation trajectories and worse on the 40 test ones (BUILD_NOTES.md, "Quickstart").
     config.model.encoder_context = 1
     config.pose_init.amortise_steps = QUICKSTART_AMORTISE_STEPS
-    # pose.py's encoder-alone phase, relabel round and five-frame initial state were not
-    # measured at this budget: the quickstart stays at the settings its README figures
-    # were measured with.
+    # pose.py's encoder-alone phase, relabel round, five-frame initial state and decoder
+    # refit were not measured at this budget: the quickstart stays at the settings its
+    # README figures were measured with.
     config.pose_init.amortise_encoder_steps = 0
     config.pose_init.relabel_rounds = 0
     config.model.initial_state_frames = 2
+    config.decoder_refit.steps = 0
     config.training.num_steps = QUICKSTART_STEPS
     config.training.eval_every = 100
     config.training.checkpoint_every = 100
