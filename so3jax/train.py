@@ -467,7 +467,8 @@ def _pose_init_variables(config, spec: ModelSpec, dataset, splits, workdir: path
         checkpoints.close()
     camera = splats.Camera.from_metadata(dataset.metadata)
     init_key, pose_key = jax.random.split(jax.random.fold_in(jax.random.key(config.seed), 1))
-    variables = model.init_variables(spec, key=init_key)
+    # One compiled program (op by op, each initialiser would compile on its own).
+    variables = jax.jit(lambda key: model.init_variables(spec, key=key))(init_key)
     variables, _ = pose_init.run_pose_init(
         pose_init_spec_from_config(config), spec, variables, dataset.images[splits["train"]], camera,
         key=pose_key, cache_dir=workdir / POSE_INIT_DIR, show_progress=jax.process_index() == 0,

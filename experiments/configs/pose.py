@@ -38,13 +38,13 @@ def get_config(preset: str = "uniform_prism"):
     # Chosen on validation (uniform prism and nu cube: residual, 30-step MSE and floor all
     # lower than at 6000; BUILD_NOTES.md, "A longer amortisation of the encoder").
     config.pose_init.amortise_steps = 12000
-    # Then steps of the encoder's regression alone (about 1.6x the joint step's rate).
-    # 12000 were chosen on validation against none (uniform prism and nu cube: residual,
-    # fraction within 0.2 and floor lower on both, 30-step MSE 50.51 against 57.32 on the nu
-    # cube and 32.95 against 32.55 on the prism; BUILD_NOTES.md, "The encoder's regression
-    # alone"); 10000 make room in the 60 minutes for the decoder refit below (BUILD_NOTES.md,
-    # "The decoder refit").
-    config.pose_init.amortise_encoder_steps = 10000
+    # Then 12000 steps of the encoder's regression alone (about 1.6x the joint step's rate):
+    # chosen on validation (uniform prism and nu cube: residual, fraction within 0.2 and
+    # floor lower on both, 30-step MSE 50.51 against 57.32 on the nu cube and 32.95 against
+    # 32.55 on the prism; BUILD_NOTES.md, "The encoder's regression alone"). 10000, to make
+    # room for the decoder refit, cost the uniform prism's validation residual 0.093 against
+    # 0.086 (BUILD_NOTES.md, "The decoder refit").
+    config.pose_init.amortise_encoder_steps = 12000
     # Then one round of relabelling: a rigid-body rollout fitted through the encoder's own
     # encodings of every labelled trajectory, and 12000 more steps of the encoder alone on
     # those. Chosen on validation (uniform prism, nu prism and nu cube: residual, fraction
@@ -57,9 +57,9 @@ def get_config(preset: str = "uniform_prism"):
     # BUILD_NOTES.md, "An initial state from five encodings").
     config.model.initial_state_frames = 5
     # After the fine-tuning, the decoder alone on the encoder's own rotations
-    # (so3jax/decoder_refit.py). Chosen on validation (uniform prism: floor 6.11 -> 4.96 at
-    # 3000 steps, 4.73 at 6000, for a 30-step MSE 1.0 % and 0.8 % higher; BUILD_NOTES.md,
-    # "The decoder refit").
+    # (so3jax/decoder_refit.py; 96 s). Chosen on validation (uniform prism: floor 6.11 ->
+    # 4.96 at 3000 steps, 4.73 at 6000, for a 30-step MSE 1.0 % and 0.8 % higher;
+    # BUILD_NOTES.md, "The decoder refit").
     config.decoder_refit.steps = 3000
     config.optimizer.learning_rate_networks = 3e-4
     config.optimizer.learning_rate_dynamics = 3e-4
