@@ -25,6 +25,14 @@ settings.register_profile("thorough", max_examples=1000, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 
+# The suite compiles far more than it runs (a pose-first test run compiles some 300
+# programs and runs most of them a few times), so the tests compile with LLVM's O0
+# backend: the same HLO and the same float semantics, 28 % less time on
+# tests/test_decoder_refit.py (BUILD_NOTES.md, "Reliability"). Set before jax starts its
+# backend; inherited by the tests' subprocesses. Training and the benchmarks keep O3.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+
 # Runs of the same config in one test run (resume tests, subprocesses) compile identical
 # programs; one persistent compilation cache for the whole run compiles each of them once.
 # The first process to load this file (pytest itself, or its xdist controller) makes the

@@ -142,7 +142,9 @@ SHARDED_SCRIPT = textwrap.dedent(
 
 def run_sharded(dataset_dir, workdir, device_count):
     environment = dict(
-        os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={device_count}", JAX_PLATFORMS="cpu"
+        os.environ,
+        XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={device_count}".strip(),
+        JAX_PLATFORMS="cpu",
     )
     result = subprocess.run(
         [sys.executable, "-c", SHARDED_SCRIPT, str(dataset_dir), str(workdir)],

@@ -54,7 +54,10 @@ def test_add_training_flags_respects_the_opt_out_and_existing_flags(monkeypatch)
 
 
 def test_training_flags_and_layers_give_the_plain_xla_losses_and_gradients(tmp_path):
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "SO3JAX_NO_YNN")}
+    # The subprocess adds the training flags to this process's XLA_FLAGS (the suite's
+    # backend level, tests/conftest.py), so the two differ by the training flags alone.
+    env = {k: v for k, v in os.environ.items() if k != "SO3JAX_NO_YNN"}
+    env["XLA_FLAGS"] = " ".join(flag for flag in env.get("XLA_FLAGS", "").split() if "ynn_fusion" not in flag)
     out = tmp_path / "flagged.npz"
     subprocess.run([sys.executable, "-c", _FLAGGED, str(out)], env=env, check=True, cwd=os.getcwd())
     flagged = np.load(out)
