@@ -38,6 +38,7 @@ from so3jax import atomic, model, pose_init
 
 REFIT_DIR = "decoder_refit"
 _ENCODINGS, _STATE, _DECODER, _REPORT = "encodings.npz", "state.msgpack", "decoder.msgpack", "report.json"
+_FIGURES = ("steps", "seconds", "mse", "start", "decoder")  # a finished refit's entries of report.json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,9 +59,8 @@ class RefitSpec:
     checkpoint_every: int = 500
 
     def __post_init__(self):
-        for name in ("steps",):
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
-                raise ValueError(f"RefitSpec.{name} must be a non-negative integer, got {getattr(self, name)!r}")
+        if not (isinstance(self.steps, int) and self.steps >= 0):
+            raise ValueError(f"RefitSpec.steps must be a non-negative integer, got {self.steps!r}")
         for name in ("batch", "checkpoint_every"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) > 0):
                 raise ValueError(f"RefitSpec.{name} must be a positive integer, got {getattr(self, name)!r}")
@@ -84,6 +84,14 @@ def fingerprint(variables: model.Variables) -> str:
         digest.update(f"{jax.tree_util.keystr(path)}|{array.dtype}|{array.shape}|".encode())
         digest.update(array.tobytes())
     return digest.hexdigest()
+
+
+def _with_decoder(variables: model.Variables, decoder_params, decoder_stats) -> model.Variables:
+    """``variables`` with the decoder's parameters and batch statistics replaced."""
+    return {
+        "params": {**variables["params"], "decoder": decoder_params},
+        "batch_stats": {**variables["batch_stats"], "decoder": decoder_stats},
+    }
 
 
 def make_refit_step(
@@ -112,11 +120,9 @@ def make_refit_step(
     optimizer = optax.adam(optax.cosine_decay_schedule(spec.learning_rate, max(1, spec.steps), alpha=0.01))
 
     def loss(decoder_params, decoder_stats, images, inputs):
-        full = {
-            "params": {**variables["params"], "decoder": decoder_params},
-            "batch_stats": {**variables["batch_stats"], "decoder": decoder_stats},
-        }
-        decoded, stats = model.decode(model_spec, full, inputs, train=True)
+        decoded, stats = model.decode(
+            model_spec, _with_decoder(variables, decoder_params, decoder_stats), inputs, train=True
+        )
         return jnp.mean((decoded - images) ** 2), stats
 
     @jax.jit
@@ -177,10 +183,8 @@ def refit_decoder(
     settings = _settings(spec, fingerprint(variables), train_images)
     report = _read_report(cache_dir)
     decoder_path = cache_dir / _DECODER
-    if report.get("settings") == settings and "decoder" in report and decoder_path.is_file():
-        refitted = apply(cache_dir, variables)
-        if refitted is not None:
-            return refitted, {name: report[name] for name in ("steps", "seconds", "mse", "start", "decoder")}
+    if report.get("settings") == settings and (applied := apply(cache_dir, variables)) is not None:
+        return applied
     resumable = report.get("settings") == settings
     if report and not resumable:
         log(f"decoder refit: {cache_dir} was made from other settings or another checkpoint; starting it afresh")
@@ -234,10 +238,7 @@ def refit_decoder(
             atomic.write_bytes(state_path, flax.serialization.msgpack_serialize(payload))
         progress.update(1)
     progress.close()
-    refitted = {
-        "params": {**variables["params"], "decoder": jax.device_get(params)},
-        "batch_stats": {**variables["batch_stats"], "decoder": jax.device_get(stats)},
-    }
+    refitted = _with_decoder(variables, jax.device_get(params), jax.device_get(stats))
     tail = [value for step, value in losses if step >= spec.steps - 100]
     figures = {
         "steps": spec.steps,
@@ -257,41 +258,35 @@ def refit_decoder(
     return refitted, figures
 
 
-def apply(cache_dir: pathlib.Path, variables: model.Variables) -> model.Variables | None:
-    """The variables with a finished refit's decoder, if the refit started from these variables.
+def apply(cache_dir: pathlib.Path, variables: model.Variables) -> tuple[model.Variables, dict] | None:
+    """A finished refit's decoder on ``variables``, if the refit started from these variables.
 
     Args:
       cache_dir: the stage's directory (``WORKDIR/decoder_refit``).
       variables: variables restored from a checkpoint.
 
     Returns:
-      The variables with the refitted decoder and its statistics; None when there is no
-      finished refit, or it started from other variables (another checkpoint).
+      ``(variables, figures)``: the variables with the refitted decoder and its
+      statistics, and the refit's figures (`refit_decoder`'s report); None when there is
+      no finished refit, or it started from other variables (another checkpoint).
     """
     cache_dir = pathlib.Path(cache_dir)
-    report = _read_report(cache_dir)
+    figures = finished_report(cache_dir)
     decoder_path = cache_dir / _DECODER
-    if "decoder" not in report or not decoder_path.is_file():
+    if figures is None or not decoder_path.is_file():
         return None
     variables = jax.tree.map(np.asarray, jax.device_get(variables))
-    if report.get("settings", {}).get("start") != fingerprint(variables):
+    if figures["start"] != fingerprint(variables):
         return None
     target = {"params": variables["params"]["decoder"], "batch_stats": variables["batch_stats"]["decoder"]}
     decoder = flax.serialization.from_state_dict(target, flax.serialization.msgpack_restore(decoder_path.read_bytes()))
-    refitted = {
-        "params": {**variables["params"], "decoder": decoder["params"]},
-        "batch_stats": {**variables["batch_stats"], "decoder": decoder["batch_stats"]},
-    }
-    if fingerprint(refitted) != report["decoder"]:
+    refitted = _with_decoder(variables, decoder["params"], decoder["batch_stats"])
+    if fingerprint(refitted) != figures["decoder"]:
         return None
-    return refitted
+    return refitted, figures
 
 
 def finished_report(cache_dir: pathlib.Path) -> dict | None:
     """A finished refit's figures (`refit_decoder`'s report), or None."""
     report = _read_report(pathlib.Path(cache_dir))
-    return (
-        {name: report[name] for name in ("steps", "seconds", "mse", "start", "decoder")}
-        if "decoder" in report
-        else None
-    )
+    return {name: report[name] for name in _FIGURES} if "decoder" in report else None

@@ -182,15 +182,15 @@ def restore_variables(spec: model.ModelSpec, config, workdir: pathlib.Path, chec
         checkpoints.close()
     variables = {"params": state.params, "batch_stats": state.batch_stats}
     refit_dir = pathlib.Path(workdir) / decoder_refit.REFIT_DIR
-    refitted = decoder_refit.apply(refit_dir, variables)
-    if refitted is None:
-        if decoder_refit.finished_report(refit_dir) is not None:
-            notify(
-                f"{refit_dir}: the decoder refit started from another checkpoint than step {int(state.step)}'s; "
-                "its decoder is not used"
-            )
-        return variables, int(state.step), None
-    return refitted, int(state.step), decoder_refit.finished_report(refit_dir)
+    applied = decoder_refit.apply(refit_dir, variables)
+    if applied is not None:
+        return applied[0], int(state.step), applied[1]
+    if decoder_refit.finished_report(refit_dir) is not None:
+        notify(
+            f"{refit_dir}: the decoder refit started from another checkpoint than step {int(state.step)}'s; "
+            "its decoder is not used"
+        )
+    return variables, int(state.step), None
 
 
 def _training_minutes(records: list[dict]) -> float:

@@ -109,7 +109,8 @@ def test_a_refit_lowers_the_floor_moves_the_decoder_alone_and_resumes_to_the_sam
         log=lambda line: pytest.fail(f"the finished refit ran again: {line}"),
     )  # fmt: skip
     assert _leaves_equal(again, straight)
-    assert _leaves_equal(decoder_refit.apply(tmp_path / "straight", variables), straight)
+    applied, applied_figures = decoder_refit.apply(tmp_path / "straight", variables)
+    assert _leaves_equal(applied, straight) and applied_figures["decoder"] == figures["decoder"]
     other = jax.tree.map(np.copy, variables)
     first_leaf = jax.tree.leaves(other["params"]["encoder"])[0]
     first_leaf.flat[0] += 1.0
