@@ -53,6 +53,14 @@ def main(argv):
             f"{100 * clear['fraction_of_pairs']:.0f} % of pairs more than {clear['clear_deg']:g} deg from face-on, "
             f"median over median {clear['median_speed_ratio']:.3f}"
         )
+    turn = latent.get("turn_rate")
+    if turn and turn["rate_ratio"] is not None:
+        ratios = ", ".join(f"{span} {ratio:.3f}" for span, ratio in zip(turn["spans"], turn["ratio"], strict=True))
+        print(
+            f"    turn rate over the truth {turn['rate_ratio']:.3f} (slope of the mean turn from "
+            f"{turn['spans'][-2]} to {turn['spans'][-1]} frames, the encoder's jitter left out); "
+            f"mean turn over the truth by span: {ratios}"
+        )
     pose = latent["alignment"]
     print(
         f"  pose residual {pose['residual_rad']:.3f} rad (median {pose['residual_median_rad']:.3f}), "

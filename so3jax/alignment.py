@@ -242,3 +242,55 @@ def speed_clear_of_face_on(
         "speed_ratio": float(encoded_speed[clear].mean() / true_speed[clear].mean()) if clear.any() else None,
         "median_speed_ratio": float(np.median(encoded_speed) / np.median(true_speed)),
     }
+
+
+def turn_rate(encoded: np.ndarray, true_rotations: np.ndarray, *, spans: tuple[int, ...] = (1, 5, 10)) -> dict:
+    """The latent's rate of turning against the truth, with the encoder's jitter taken out.
+
+    The angle of ``R_t^T R_{t+s}`` over a span of ``s`` frames is the body's turn in those
+    frames, disturbed by the encoder's error at both ends. An unbiased error of a few
+    hundredths of a radian a frame still lengthens every short turn (in 3D
+    ``E|a + n| ~ |a| + sigma^2 / |a|`` for a turn ``a`` and an error ``n`` of variance
+    ``sigma^2`` an axis), so the mean speed over one frame counts the jitter as speed. The
+    jitter's part of the mean angle falls with the span, the rate's grows: the slope of the
+    mean angle between the two longest spans ``s1 < s2`` is the rate, short by about
+    ``sigma^2 / (|a_1| |a_2|)`` (1 % at 0.05 rad an axis over turns of 0.5 and 1 rad).
+
+    Args:
+      encoded: ``(N, T, 3, 3)`` encoded rotations.
+      true_rotations: ``(N, T, 3, 3)`` the frames' true rotations.
+      spans: frame spans, increasing; those of ``T`` frames or more are left out.
+
+    Returns:
+      ``spans`` kept, ``encoded_rad`` and ``true_rad`` (mean angle over each span),
+      ``ratio`` (their ratio a span), ``rate_ratio`` (encoded over true slope of the mean
+      angle between the two longest spans; None with fewer than two) and ``true_max_rad``
+      (the largest true turn over the longest span: the angles fold above pi, so the
+      figures hold while it stays clear of pi).
+    """
+    encoded, true_rotations = np.asarray(encoded, np.float64), np.asarray(true_rotations, np.float64)
+    if encoded.shape != true_rotations.shape or encoded.ndim != 4 or encoded.shape[-2:] != (3, 3):
+        raise ValueError(
+            f"encoded and true_rotations must both be (N, T, 3, 3), got {encoded.shape} and {true_rotations.shape}"
+        )
+    if list(spans) != sorted(set(spans)) or spans[0] < 1:
+        raise ValueError(f"spans must be increasing positive frame counts, got {spans}")
+    kept = [int(span) for span in spans if span < encoded.shape[1]]
+
+    def angles(rotations, span):
+        relative = np.swapaxes(rotations[:, :-span], -1, -2) @ rotations[:, span:]
+        return np.arccos(np.clip((np.trace(relative, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
+
+    encoded_rad = [float(angles(encoded, span).mean()) for span in kept]
+    true_rad = [float(angles(true_rotations, span).mean()) for span in kept]
+    rate_ratio = None
+    if len(kept) >= 2 and true_rad[-1] > true_rad[-2]:
+        rate_ratio = (encoded_rad[-1] - encoded_rad[-2]) / (true_rad[-1] - true_rad[-2])
+    return {
+        "spans": kept,
+        "encoded_rad": encoded_rad,
+        "true_rad": true_rad,
+        "ratio": [e / t if t > 0 else None for e, t in zip(encoded_rad, true_rad, strict=True)],
+        "rate_ratio": rate_ratio,
+        "true_max_rad": float(angles(true_rotations, kept[-1]).max()) if kept else None,
+    }

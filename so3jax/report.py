@@ -238,6 +238,7 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
         "encoded_rad_per_frame": float(encoded_speed),
         "true_rad_per_frame": float(true_speed),
         "speed_ratio": float(encoded_speed / true_speed),
+        "turn_rate": alignment.turn_rate(encoded, true_rotations),
     }
     view_axis = alignment.view_axis(dataset.metadata)
     if view_axis is not None:

@@ -126,6 +126,49 @@ def test_speed_clear_of_face_on_leaves_out_the_pairs_that_touch_a_face_on_frame(
     assert result["median_speed_ratio"] == pytest.approx(1.0, abs=1e-9)
 
 
+def _turning(rate: float, frames: int = 60, trajectories: int = 4) -> np.ndarray:
+    """Rotations turning at ``rate`` rad a frame about a fixed tilted axis, one start each."""
+    axis = np.array([1.0, 2.0, 2.0]) / 3.0
+    starts = ScipyRotation.random(trajectories, random_state=3).as_matrix()
+    turns = ScipyRotation.from_rotvec(rate * np.arange(frames)[:, None] * axis).as_matrix()
+    return starts[:, None] @ turns[None]
+
+
+def test_turn_rate_of_a_scaled_latent_is_its_scale_on_every_span():
+    true, faster = _turning(0.1), _turning(0.15)
+    result = alignment.turn_rate(faster, true)
+    assert result["spans"] == [1, 5, 10]
+    np.testing.assert_allclose(result["true_rad"], [0.1, 0.5, 1.0], rtol=1e-9)
+    np.testing.assert_allclose(result["ratio"], 1.5, rtol=1e-9)
+    assert result["rate_ratio"] == pytest.approx(1.5, rel=1e-9)
+    assert result["true_max_rad"] == pytest.approx(1.0, rel=1e-9)
+
+
+def test_turn_rate_leaves_out_an_unbiased_jitter_that_the_per_frame_speed_counts():
+    # The truth at 0.1 rad a frame, encoded with an independent error of 0.05 rad an axis.
+    true = _turning(0.1, frames=400, trajectories=25)
+    noise = np.random.default_rng(0).normal(scale=0.05, size=true.shape[:2] + (3,))
+    encoded = true @ ScipyRotation.from_rotvec(noise.reshape(-1, 3)).as_matrix().reshape(true.shape)
+    result = alignment.turn_rate(encoded, true)
+    # Over one frame the error (variance 2 x 0.05^2 an axis on a pair) lengthens the mean
+    # turn by about 2 x 0.05^2 / 0.1 = 0.05 rad, half as much again; the slope between 5 and
+    # 10 frames is short of the rate by about 2 x 0.05^2 / (0.5 x 1.0) = 1 %.
+    assert result["ratio"][0] > 1.3
+    assert result["rate_ratio"] == pytest.approx(1.0, abs=0.02)
+    np.testing.assert_allclose(result["true_rad"], [0.1, 0.5, 1.0], rtol=1e-9)
+
+
+def test_turn_rate_keeps_the_spans_the_trajectories_hold_and_refuses_bad_input():
+    short = _turning(0.1, frames=6)
+    result = alignment.turn_rate(short, short)
+    assert result["spans"] == [1, 5] and result["rate_ratio"] == pytest.approx(1.0)
+    assert alignment.turn_rate(short[:, :3], short[:, :3])["rate_ratio"] is None
+    with pytest.raises(ValueError, match="must both be"):
+        alignment.turn_rate(short, short[:, :4])
+    with pytest.raises(ValueError, match="spans must be increasing"):
+        alignment.turn_rate(short, short, spans=(5, 1))
+
+
 def test_view_axis_points_from_the_target_to_the_camera():
     metadata = {"camera": {"position": [0.0, 0.0, 3.6], "looks_at": [0.0, 0.0, 0.0]}}
     np.testing.assert_allclose(alignment.view_axis(metadata), [0.0, 0.0, 1.0])

@@ -217,6 +217,8 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     clear = result["latent"]["speed_clear_of_face_on"]
     assert set(clear) == {"clear_deg", "fraction_of_pairs", "speed_ratio", "median_speed_ratio"}
     assert 0 <= clear["fraction_of_pairs"] <= 1 and clear["median_speed_ratio"] > 0
+    turn = result["latent"]["turn_rate"]
+    assert turn["spans"] == [1, 5, 10] and len(turn["ratio"]) == 3 and turn["true_max_rad"] > 0
     # The decoder drawing the scored test frames from the aligned true rotations.
     for latent in (result["latent"], result["latent_val"]):
         at_truth = latent["alignment"]["decoder_at_aligned_truth"]
@@ -430,6 +432,7 @@ def test_latent_report_of_a_perfect_latent_in_another_frame_and_scale_matches_th
     np.testing.assert_allclose(latent["alignment"]["body_rotation"], body, atol=1e-6)
     assert latent["inertia"]["max_relative_error"] < 1e-6 and max(latent["inertia"]["axis_angles_deg"]) < 1e-3
     assert latent["speed_ratio"] == pytest.approx(1.0, abs=1e-9)
+    assert latent["turn_rate"]["rate_ratio"] == pytest.approx(1.0, abs=1e-9)
     assert latent["momentum"]["predicted_relative_rms_error"] < 1e-6
     # Two-frame rates are midpoint estimates: O(dt^2) from the mean of the end points.
     assert latent["momentum"]["encoded_relative_rms_error"] < 2e-3
