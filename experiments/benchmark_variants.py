@@ -7,7 +7,9 @@
 A benchmark, not a test. Each ``--variant`` is ``LABEL[;KEY=VALUE...]`` with keys
 ``xla_flags`` (the whole ``XLA_FLAGS`` of that variant; without it, `experiments.xla_cpu`'s
 training flags), ``conv_impl``, ``pool_impl``, ``chunk`` (``config.model`` fields; without
-them, the training defaults), ``decoder`` (``config.model.decoder_kind``) and ``tree`` (a
+them, the training defaults), ``decoder`` (``config.model.decoder_kind``), ``malloc``
+(``default``: glibc's malloc as it comes, ``SO3JAX_NO_MALLOPT=1``; without it, the
+training process's `experiments.xla_cpu.keep_freed_memory`) and ``tree`` (a
 checkout of another so3jax version, e.g. a ``git worktree`` of the commit before a change,
 that the child runs from: before/after timings of the same step). XLA reads
 its flags once a process, so every variant is a child process that compiles the training
@@ -15,7 +17,8 @@ step of `experiments.train_step_timing.training_spec` on the same random windows
 waits; each round then asks every child in turn (the order rotates) for ``--steps`` timed
 steps, so a change of load on a shared machine hits every variant alike. Printed per
 variant: median step, images/s, speed over the first variant (median of the per-round
-ratios), and the largest relative difference of its first step's loss terms and gradient
+ratios), the process's minor page faults and kernel (system) CPU seconds a timed step,
+and the largest relative difference of its first step's loss terms and gradient
 norm from the first variant's (the same mathematics up to float rounding).
 """
 
@@ -33,7 +36,7 @@ _ROUNDS = flags.DEFINE_integer("rounds", 4, "interleaved rounds")
 _STEPS = flags.DEFINE_integer("steps", 2, "timed steps a variant and round")
 _WORKER = flags.DEFINE_string("worker", "", "internal: run as the child of this JSON variant")
 
-_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder", "tree")
+_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder", "malloc", "tree")
 
 
 def parse_variant(text: str) -> dict:
@@ -45,6 +48,8 @@ def parse_variant(text: str) -> dict:
         if not sep or key.strip() not in _KEYS:
             raise app.UsageError(f"--variant {text!r}: {field!r} is not KEY=VALUE with KEY one of {_KEYS}")
         variant[key.strip()] = value.strip()
+    if variant.get("malloc", "default") != "default":
+        raise app.UsageError(f"--variant {text!r}: malloc must be 'default' (leave it out for the training setting)")
     return variant
 
 
@@ -61,6 +66,8 @@ def parse_shape(text: str) -> tuple[int, int]:
 
 def worker(variant: dict, batch: int, frames: int) -> None:
     """The child: compiles the step, reports its first metrics, then times steps on request."""
+    import resource
+
     from experiments import xla_cpu
 
     xla_cpu.add_training_flags()
@@ -80,7 +87,11 @@ def worker(variant: dict, batch: int, frames: int) -> None:
     first = {name: float(metrics[name]) for name in ("total", "ae", "dyn", "latent_rotation", "grad_norm")}
     print(json.dumps({"metrics": first, "xla_flags": os.environ.get("XLA_FLAGS", ""), "spec": str(spec)}), flush=True)
     for line in sys.stdin:
-        print(json.dumps(step.time_steps(int(line))), flush=True)
+        before = resource.getrusage(resource.RUSAGE_SELF)
+        seconds = step.time_steps(int(line))
+        after = resource.getrusage(resource.RUSAGE_SELF)
+        usage = {"faults": after.ru_minflt - before.ru_minflt, "system_s": after.ru_stime - before.ru_stime}
+        print(json.dumps({"seconds": seconds, **usage}), flush=True)
 
 
 def main(argv):
@@ -95,6 +106,9 @@ def main(argv):
         env = dict(os.environ)
         if "xla_flags" in variant:
             env["XLA_FLAGS"], env["SO3JAX_NO_YNN"] = variant["xla_flags"], "1"
+        env.pop("SO3JAX_NO_MALLOPT", None)
+        if variant.get("malloc") == "default":
+            env["SO3JAX_NO_MALLOPT"] = "1"
         argv = [sys.executable, "-m", "experiments.benchmark_variants", f"--shape={_SHAPE.value}"]
         argv.append(f"--worker={json.dumps(variant)}")
         cwd = variant.get("tree")
@@ -108,7 +122,7 @@ def main(argv):
         info = json.loads(process.stdout.readline())  # one compile at a time: no contention between them
         children.append((variant, process, info))
         print(f"{variant['label']}: XLA_FLAGS={info['xla_flags']!r}; {info['spec']}", flush=True)
-    seconds = [[] for _ in children]
+    seconds, usage = [[] for _ in children], [[] for _ in children]
     for index in range(_ROUNDS.value):
         order = list(range(len(children)))
         order = order[index % len(order) :] + order[: index % len(order)]
@@ -116,7 +130,9 @@ def main(argv):
             _, process, _ = children[i]
             process.stdin.write(f"{_STEPS.value}\n")
             process.stdin.flush()
-            seconds[i].append(json.loads(process.stdout.readline()))
+            reply = json.loads(process.stdout.readline())
+            seconds[i].append(reply["seconds"])
+            usage[i].append(reply)
     for _, process, _ in children:
         process.stdin.close()
         process.wait()
@@ -126,9 +142,13 @@ def main(argv):
         f"jax {jax.__version__}, shape {_SHAPE.value}, {_ROUNDS.value} rounds x {_STEPS.value} steps, "
         f"load average (1 min) {os.getloadavg()[0]:.1f} at the end, {os.cpu_count()} CPUs"
     )
-    print(f"{'variant':40s} {'step s':>8s} {'img/s':>8s} {'x first':>8s} {'max rel. diff of metrics':>25s}")
+    print(
+        f"{'variant':40s} {'step s':>8s} {'img/s':>8s} {'x first':>8s} {'faults':>9s} {'sys s':>7s} "
+        f"{'max rel. diff of metrics':>25s}"
+    )
+    timed_steps = _ROUNDS.value * _STEPS.value
     base_metrics = children[0][2]["metrics"]
-    for (variant, _, info), rounds in zip(children, seconds, strict=True):
+    for (variant, _, info), rounds, replies in zip(children, seconds, usage, strict=True):
         median = statistics.median(t for r in rounds for t in r)
         speedup = statistics.median(
             statistics.median(b) / statistics.median(r) for b, r in zip(seconds[0], rounds, strict=True)
@@ -136,7 +156,12 @@ def main(argv):
         diff = max(
             abs(info["metrics"][k] - v) / max(abs(v), 1e-30) for k, v in base_metrics.items() if v == v
         )  # fmt: skip
-        print(f"{variant['label']:40s} {median:8.3f} {batch * frames / median:8.1f} {speedup:8.2f} {diff:25.2e}")
+        faults = sum(reply["faults"] for reply in replies) / timed_steps
+        system = sum(reply["system_s"] for reply in replies) / timed_steps
+        print(
+            f"{variant['label']:40s} {median:8.3f} {batch * frames / median:8.1f} {speedup:8.2f} "
+            f"{faults:9.0f} {system:7.3f} {diff:25.2e}"
+        )
 
 
 if __name__ == "__main__":
