@@ -7,8 +7,8 @@ A benchmark, not a test. The step is built as `experiments.run` builds it: the m
 and recipe of ``experiments/configs/default.py`` through `so3jax.train.model_spec_from_config`
 (so ``"auto"`` layers and chunking resolve as in training: the custom CPU gradients and
 chunks of `so3jax.train.CPU_CONV_CHUNK_SIZE` on CPU, plain XLA on GPU), and the XLA CPU
-flags and malloc setting of `experiments.xla_cpu` (``SO3JAX_NO_YNN=1`` leaves the YNN flag
-out, ``SO3JAX_NO_MALLOPT=1`` the malloc setting, as for training). The flags override single fields. For each batch size it compiles the step,
+flags of `experiments.xla_cpu` (``SO3JAX_NO_YNN=1`` leaves the YNN flag out, as for
+training). The flags override single fields. For each batch size it compiles the step,
 runs two warm-up steps, then times ``--repeats`` steps one by one (each ended with
 ``block_until_ready``) and prints the median. "Images" are window frames: a step of
 batch B and window tau encodes B * tau frames (and decodes B * (2 tau - 1)).
@@ -72,8 +72,7 @@ def main(argv):
     )  # fmt: skip
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} x{jax.device_count()}, "
           f"{len(os.sched_getaffinity(0))} cores, load average {os.getloadavg()[0]:.1f}; "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; malloc "
-          f"{'as glibc ships it' if os.environ.get('SO3JAX_NO_MALLOPT') else 'keeps freed memory'}; decoder {spec.decoder_kind}, "
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; decoder {spec.decoder_kind}, "
           f"conv {spec.conv_impl}, pool {spec.pool_impl}, chunk {spec.conv_chunk_size}")  # fmt: skip
     print(f"float32 matmul 1024^3: {matmul_gflops():.1f} GFLOP/s")
     print(

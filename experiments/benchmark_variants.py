@@ -7,9 +7,7 @@
 A benchmark, not a test. Each ``--variant`` is ``LABEL[;KEY=VALUE...]`` with keys
 ``xla_flags`` (the whole ``XLA_FLAGS`` of that variant; without it, `experiments.xla_cpu`'s
 training flags), ``conv_impl``, ``pool_impl``, ``chunk`` (``config.model`` fields; without
-them, the training defaults), ``decoder`` (``config.model.decoder_kind``), ``malloc``
-(``default``: glibc's malloc as it comes, ``SO3JAX_NO_MALLOPT=1``; without it, the
-training process's `experiments.xla_cpu.keep_freed_memory`) and ``tree`` (a
+them, the training defaults), ``decoder`` (``config.model.decoder_kind``) and ``tree`` (a
 checkout of another so3jax version, e.g. a ``git worktree`` of the commit before a change,
 that the child runs from: before/after timings of the same step). XLA reads
 its flags once a process, so every variant is a child process that compiles the training
@@ -36,7 +34,7 @@ _ROUNDS = flags.DEFINE_integer("rounds", 4, "interleaved rounds")
 _STEPS = flags.DEFINE_integer("steps", 2, "timed steps a variant and round")
 _WORKER = flags.DEFINE_string("worker", "", "internal: run as the child of this JSON variant")
 
-_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder", "malloc", "tree")
+_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder", "tree")
 
 
 def parse_variant(text: str) -> dict:
@@ -48,8 +46,6 @@ def parse_variant(text: str) -> dict:
         if not sep or key.strip() not in _KEYS:
             raise app.UsageError(f"--variant {text!r}: {field!r} is not KEY=VALUE with KEY one of {_KEYS}")
         variant[key.strip()] = value.strip()
-    if variant.get("malloc", "default") != "default":
-        raise app.UsageError(f"--variant {text!r}: malloc must be 'default' (leave it out for the training setting)")
     return variant
 
 
@@ -106,9 +102,6 @@ def main(argv):
         env = dict(os.environ)
         if "xla_flags" in variant:
             env["XLA_FLAGS"], env["SO3JAX_NO_YNN"] = variant["xla_flags"], "1"
-        env.pop("SO3JAX_NO_MALLOPT", None)
-        if variant.get("malloc") == "default":
-            env["SO3JAX_NO_MALLOPT"] = "1"
         argv = [sys.executable, "-m", "experiments.benchmark_variants", f"--shape={_SHAPE.value}"]
         argv.append(f"--worker={json.dumps(variant)}")
         cwd = variant.get("tree")

@@ -6,7 +6,6 @@ must equal those of plain XLA layers, unchunked, without the flags (this process
 """
 
 import os
-import pathlib
 import subprocess
 import sys
 import textwrap
@@ -47,7 +46,6 @@ _FLAGGED = (
 def test_add_training_flags_respects_the_opt_out_and_existing_flags(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
     monkeypatch.delenv("SO3JAX_NO_YNN", raising=False)
-    monkeypatch.setenv("SO3JAX_NO_MALLOPT", "1")  # this process's malloc as it is
     assert xla_cpu.add_training_flags() == f"--xla_cpu_enable_fast_math=false {xla_cpu.TRAINING_FLAGS}"
     assert xla_cpu.add_training_flags() == f"--xla_cpu_enable_fast_math=false {xla_cpu.TRAINING_FLAGS}"  # once
     monkeypatch.setenv("XLA_FLAGS", "")
@@ -81,43 +79,3 @@ def test_training_flags_and_layers_give_the_plain_xla_losses_and_gradients(tmp_p
         np.testing.assert_allclose(
             flagged[str(index)], whole, rtol=1e-3, atol=max(floor, 1e-4 * float(np.abs(whole).max()))
         )
-
-
-REPOSITORY = pathlib.Path(__file__).resolve().parents[1]
-
-_FAULTS = textwrap.dedent("""
-    import ctypes, ctypes.util, resource, sys
-    from experiments import xla_cpu
-    told = xla_cpu.keep_freed_memory()
-    libc = ctypes.CDLL(ctypes.util.find_library("c"))
-    libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, (ctypes.c_size_t,)
-    libc.free.argtypes = (ctypes.c_void_p,)
-    size, faults = 64 << 20, []
-    for _ in range(4):
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        block = libc.malloc(size)
-        ctypes.memset(block, 1, size)  # touch every page, as a step writes its temporaries
-        libc.free(block)
-        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
-    print(told, *faults)
-""")
-
-
-def _block_faults(**env) -> tuple[bool, list[int]]:
-    """Page faults of a 64 MiB malloc, written and freed four times, in a fresh process."""
-    environ = {key: value for key, value in os.environ.items() if key != "SO3JAX_NO_MALLOPT"} | env
-    out = subprocess.run(
-        [sys.executable, "-c", _FAULTS], capture_output=True, text=True, check=True, env=environ, cwd=REPOSITORY
-    ).stdout.split()
-    return out[0] == "True", [int(count) for count in out[1:]]
-
-
-def test_kept_memory_serves_a_freed_block_again_without_page_faults():
-    pages = (64 << 20) // os.sysconf("SC_PAGE_SIZE")
-    told, faults = _block_faults()
-    assert told
-    # The first block faults its pages in; the later ones reuse them.
-    assert faults[0] >= pages // 2 and max(faults[1:]) < pages // 100
-    # glibc's default unmaps a block this large on free: every block faults afresh.
-    told, faults = _block_faults(SO3JAX_NO_MALLOPT="1")
-    assert not told and min(faults) >= pages // 2
