@@ -115,7 +115,7 @@ def main(argv):
         info = json.loads(process.stdout.readline())  # one compile at a time: no contention between them
         children.append((variant, process, info))
         print(f"{variant['label']}: XLA_FLAGS={info['xla_flags']!r}; {info['spec']}", flush=True)
-    seconds, usage = [[] for _ in children], [[] for _ in children]
+    replies = [[] for _ in children]
     for index in range(_ROUNDS.value):
         order = list(range(len(children)))
         order = order[index % len(order) :] + order[: index % len(order)]
@@ -123,9 +123,7 @@ def main(argv):
             _, process, _ = children[i]
             process.stdin.write(f"{_STEPS.value}\n")
             process.stdin.flush()
-            reply = json.loads(process.stdout.readline())
-            seconds[i].append(reply["seconds"])
-            usage[i].append(reply)
+            replies[i].append(json.loads(process.stdout.readline()))
     for _, process, _ in children:
         process.stdin.close()
         process.wait()
@@ -140,8 +138,9 @@ def main(argv):
         f"{'max rel. diff of metrics':>25s}"
     )
     timed_steps = _ROUNDS.value * _STEPS.value
+    seconds = [[reply["seconds"] for reply in rounds] for rounds in replies]
     base_metrics = children[0][2]["metrics"]
-    for (variant, _, info), rounds, replies in zip(children, seconds, usage, strict=True):
+    for (variant, _, info), rounds, usage in zip(children, seconds, replies, strict=True):
         median = statistics.median(t for r in rounds for t in r)
         speedup = statistics.median(
             statistics.median(b) / statistics.median(r) for b, r in zip(seconds[0], rounds, strict=True)
@@ -149,8 +148,8 @@ def main(argv):
         diff = max(
             abs(info["metrics"][k] - v) / max(abs(v), 1e-30) for k, v in base_metrics.items() if v == v
         )  # fmt: skip
-        faults = sum(reply["faults"] for reply in replies) / timed_steps
-        system = sum(reply["system_s"] for reply in replies) / timed_steps
+        faults = sum(reply["faults"] for reply in usage) / timed_steps
+        system = sum(reply["system_s"] for reply in usage) / timed_steps
         print(
             f"{variant['label']:40s} {median:8.3f} {batch * frames / median:8.1f} {speedup:8.2f} "
             f"{faults:9.0f} {system:7.3f} {diff:25.2e}"

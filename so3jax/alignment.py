@@ -39,9 +39,9 @@ def orthogonal_procrustes(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     return nearest_rotation(target.T @ source)
 
 
-def body_increments(rotations: np.ndarray) -> np.ndarray:
-    """``log(R_t^T R_{t+1})`` of ``(N, T, 3, 3)`` rotations: ``(N, T-1, 3)`` body-frame rotation vectors."""
-    relative = np.swapaxes(rotations[:, :-1], -1, -2) @ rotations[:, 1:]
+def body_increments(rotations: np.ndarray, span: int = 1) -> np.ndarray:
+    """``log(R_t^T R_{t+span})`` of ``(N, T, 3, 3)`` rotations: ``(N, T-span, 3)`` body-frame rotation vectors."""
+    relative = np.swapaxes(rotations[:, :-span], -1, -2) @ rotations[:, span:]
     return ScipyRotation.from_matrix(relative.reshape(-1, 3, 3)).as_rotvec().reshape(*relative.shape[:2], 3)
 
 
@@ -278,8 +278,7 @@ def turn_rate(encoded: np.ndarray, true_rotations: np.ndarray, *, spans: tuple[i
     kept = [int(span) for span in spans if span < encoded.shape[1]]
 
     def angles(rotations, span):
-        relative = np.swapaxes(rotations[:, :-span], -1, -2) @ rotations[:, span:]
-        return np.arccos(np.clip((np.trace(relative, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
+        return np.linalg.norm(body_increments(rotations, span), axis=-1)
 
     encoded_rad = [float(angles(encoded, span).mean()) for span in kept]
     true_rad = [float(angles(true_rotations, span).mean()) for span in kept]
