@@ -9,6 +9,11 @@ STAMP := $(VENV)/.installed
 PY := $(VENV)/bin/python
 WORKDIR ?= runs/quickstart
 
+# glibc's malloc on transparent huge pages for everything make runs: XLA's train step
+# 1.11-1.18x faster, its page faults gone (experiments/xla_cpu.py). A GLIBC_TUNABLES of your
+# own is kept; the entry points add the tunable to it.
+export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
+
 .PHONY: setup run demo test lint bench bench-reference clean
 
 setup: $(STAMP)

@@ -21,6 +21,8 @@ largest value, is printed beside it (all compute the same sums).
 
 from experiments import xla_cpu
 
+if __name__ == "__main__":
+    xla_cpu.restart_with_huge_pages()  # first: malloc on huge pages (experiments/xla_cpu.py)
 xla_cpu.add_training_flags()  # before jax is imported
 
 import os  # noqa: E402

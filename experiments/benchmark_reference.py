@@ -65,6 +65,8 @@ def _pin_threads() -> int:
 
 
 _CORES = _pin_threads()
+if __name__ == "__main__":
+    xla_cpu.restart_with_huge_pages()  # first: malloc on huge pages (experiments/xla_cpu.py)
 xla_cpu.add_training_flags()
 
 import json  # noqa: E402

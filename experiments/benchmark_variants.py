@@ -7,7 +7,9 @@
 A benchmark, not a test. Each ``--variant`` is ``LABEL[;KEY=VALUE...]`` with keys
 ``xla_flags`` (the whole ``XLA_FLAGS`` of that variant; without it, `experiments.xla_cpu`'s
 training flags), ``conv_impl``, ``pool_impl``, ``chunk`` (``config.model`` fields; without
-them, the training defaults), ``decoder`` (``config.model.decoder_kind``) and ``tree`` (a
+them, the training defaults), ``decoder`` (``config.model.decoder_kind``), ``env`` (``NAME=VALUE`` pairs separated by
+spaces, set in that child's environment, e.g. ``env=GLIBC_TUNABLES=glibc.malloc.hugetlb=1``)
+and ``tree`` (a
 checkout of another so3jax version, e.g. a ``git worktree`` of the commit before a change,
 that the child runs from: before/after timings of the same step). XLA reads
 its flags once a process, so every variant is a child process that compiles the training
@@ -34,7 +36,7 @@ _ROUNDS = flags.DEFINE_integer("rounds", 4, "interleaved rounds")
 _STEPS = flags.DEFINE_integer("steps", 2, "timed steps a variant and round")
 _WORKER = flags.DEFINE_string("worker", "", "internal: run as the child of this JSON variant")
 
-_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder", "tree")
+_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder", "env", "tree")
 
 
 def parse_variant(text: str) -> dict:
@@ -46,6 +48,9 @@ def parse_variant(text: str) -> dict:
         if not sep or key.strip() not in _KEYS:
             raise app.UsageError(f"--variant {text!r}: {field!r} is not KEY=VALUE with KEY one of {_KEYS}")
         variant[key.strip()] = value.strip()
+    for pair in variant.get("env", "").split():
+        if not pair.partition("=")[0] or "=" not in pair:
+            raise app.UsageError(f"--variant {text!r}: env pair {pair!r} is not NAME=VALUE")
     return variant
 
 
@@ -96,12 +101,18 @@ def main(argv):
     if _WORKER.value:
         worker(json.loads(_WORKER.value), batch, frames)
         return
+    from experiments import xla_cpu
+
+    # The children inherit malloc on huge pages, as training runs (experiments/xla_cpu.py);
+    # env=GLIBC_TUNABLES= is a variant without.
+    xla_cpu.restart_with_huge_pages()
     variants = [parse_variant(text) for text in _VARIANTS.value]
     children = []
     for variant in variants:
         env = dict(os.environ)
         if "xla_flags" in variant:
             env["XLA_FLAGS"], env["SO3JAX_NO_YNN"] = variant["xla_flags"], "1"
+        env.update(pair.partition("=")[::2] for pair in variant.get("env", "").split())
         argv = [sys.executable, "-m", "experiments.benchmark_variants", f"--shape={_SHAPE.value}"]
         argv.append(f"--worker={json.dumps(variant)}")
         cwd = variant.get("tree")

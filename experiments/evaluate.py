@@ -14,6 +14,8 @@ import os
 
 from experiments import xla_cpu
 
+if __name__ == "__main__":
+    xla_cpu.restart_with_huge_pages()  # first: malloc on huge pages (experiments/xla_cpu.py)
 # The same XLA CPU flags as experiments.run, before jax is imported.
 xla_cpu.add_training_flags()
 

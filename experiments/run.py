@@ -21,6 +21,8 @@ import pathlib
 
 from experiments import xla_cpu
 
+if __name__ == "__main__":
+    xla_cpu.restart_with_huge_pages()  # first: malloc on huge pages (experiments/xla_cpu.py)
 # Before jax is imported: XLA reads its flags once (experiments/xla_cpu.py).
 xla_cpu.add_training_flags()
 

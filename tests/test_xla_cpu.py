@@ -6,12 +6,14 @@ must equal those of plain XLA layers, unchunked, without the flags (this process
 """
 
 import os
+import platform
 import subprocess
 import sys
 import textwrap
 
 import jax
 import numpy as np
+import pytest
 
 from experiments import xla_cpu
 from so3jax import model
@@ -79,3 +81,44 @@ def test_training_flags_and_layers_give_the_plain_xla_losses_and_gradients(tmp_p
         np.testing.assert_allclose(
             flagged[str(index)], whole, rtol=1e-3, atol=max(floor, 1e-4 * float(np.abs(whole).max()))
         )
+
+
+def test_huge_page_tunables_add_the_tunable_once_and_keep_the_users():
+    assert xla_cpu.huge_page_tunables("") == "glibc.malloc.hugetlb=1"
+    assert xla_cpu.huge_page_tunables("glibc.malloc.arena_max=2") == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
+    assert xla_cpu.huge_page_tunables("glibc.malloc.hugetlb=0") == "glibc.malloc.hugetlb=0"  # the user's choice
+
+
+# Prints the environment the running program image started with (/proc/self/environ: a
+# change to os.environ without a re-exec does not show there) and the command's argument.
+# glibc parses GLIBC_TUNABLES in place, its ':' separators turned into NULs: put back.
+_RESTART = """
+import sys
+from experiments import xla_cpu
+xla_cpu.restart_with_huge_pages()
+started = open("/proc/self/environ", "rb").read().replace(b"\\0glibc.", b":glibc.").split(b"\\0")
+print([entry.decode() for entry in started if entry.startswith(b"GLIBC_TUNABLES=")], sys.argv[1:])
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc", reason="glibc only")
+@pytest.mark.parametrize(
+    ("extra", "expected"),
+    [
+        ({}, ["GLIBC_TUNABLES=glibc.malloc.hugetlb=1"]),
+        (
+            {"GLIBC_TUNABLES": "glibc.malloc.arena_max=4"},
+            ["GLIBC_TUNABLES=glibc.malloc.arena_max=4:glibc.malloc.hugetlb=1"],
+        ),
+        ({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}, ["GLIBC_TUNABLES=glibc.malloc.hugetlb=1"]),
+        ({"SO3JAX_NO_HUGE_PAGES": "1"}, []),
+    ],
+)
+def test_restart_with_huge_pages_re_executes_once_with_the_same_command_line(extra, expected):
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "SO3JAX_NO_HUGE_PAGES")}
+    env.update(extra)
+    result = subprocess.run(
+        [sys.executable, "-c", _RESTART, "--an-argument"], env=env, cwd=os.getcwd(), capture_output=True, text=True,
+        check=True,
+    )  # fmt: skip
+    assert result.stdout.splitlines() == [f"{expected!r} ['--an-argument']"]  # one process printed, argv kept

@@ -1,0 +1,26 @@
+"""The variant syntax of experiments.benchmark_variants: a bad field is named before any child starts."""
+
+import pytest
+from absl import app
+
+from experiments import benchmark_variants
+
+
+def test_parse_variant_reads_fields_and_environment_pairs():
+    variant = benchmark_variants.parse_variant("plain; chunk=0; env=GLIBC_TUNABLES= SO3JAX_NO_HUGE_PAGES=1")
+    assert variant == {"label": "plain", "chunk": "0", "env": "GLIBC_TUNABLES= SO3JAX_NO_HUGE_PAGES=1"}
+    assert benchmark_variants.parse_variant("")["label"] == "unnamed"
+
+
+@pytest.mark.parametrize(
+    ("text", "named"), [("a;threads=2", "'threads=2'"), ("a;chunk", "'chunk'"), ("a;env=NOVALUE", "'NOVALUE'")]
+)
+def test_parse_variant_names_the_bad_field(text, named):
+    with pytest.raises(app.UsageError, match=named):
+        benchmark_variants.parse_variant(text)
+
+
+def test_parse_shape_names_the_flag():
+    assert benchmark_variants.parse_shape("32x10") == (32, 10)
+    with pytest.raises(app.UsageError, match="--shape"):
+        benchmark_variants.parse_shape("32x2")
