@@ -17,7 +17,10 @@ default config (`experiments.train_step_timing.training_spec`: the fast CPU laye
 chunking, and the XLA flags of `experiments.xla_cpu`). Both sides get the same uniform
 random windows of each shape ``BxT`` (batch x frames), written once to a temporary
 ``.npy``, and are pinned to the same ``--threads`` cores (``sched_setaffinity`` before
-either starts, and ``torch.set_num_threads``). After compiling and two warm-up steps on
+either starts, and ``torch.set_num_threads``). Both run with glibc's malloc on huge pages:
+this process restarts itself with the tunable (`experiments.xla_cpu`) and the torch
+worker inherits it, so each side is at its best; ``env -u GLIBC_TUNABLES
+SO3JAX_NO_HUGE_PAGES=1`` runs both without. After compiling and two warm-up steps on
 each side, every round times ``--steps`` steps of each shape on one side then the other
 (the order alternates between rounds), so a change of machine load hits both. It prints
 per shape the median step and images/s (``B * T`` frames a step) of each side, the ratio
