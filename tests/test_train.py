@@ -39,9 +39,12 @@ def test_train_step_traces_once_and_loss_decreases(tiny_dataset):
     recipe = train_step.Recipe(total_steps=40, learning_rate_networks=3e-3)
     optimizer = train_step.make_optimizer(recipe)
     state = train_step.init_train_state(spec, optimizer, key=jax.random.key(0))
+    # The suite compiles at LLVM's O0 (tests/conftest.py), which runs these 40 steps 10x
+    # slower than O3 (74 against 7 s) for 8 s less compiling: this program is compiled at O3.
     step = jax.jit(
-        chex.assert_max_traces(train_step.make_train_step(spec, optimizer, recipe), n=1), donate_argnums=(0,)
-    )
+        chex.assert_max_traces(train_step.make_train_step(spec, optimizer, recipe), n=1),
+        donate_argnums=(0,), compiler_options={"xla_backend_optimization_level": 3},
+    )  # fmt: skip
     order = windows.WindowOrder(10, 12, 4, 8, seed=0)
     images = jax.numpy.asarray(dataset.images)
     totals = []
