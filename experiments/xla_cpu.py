@@ -7,11 +7,11 @@ train step 1.22-1.25x faster (BUILD_NOTES.md, "Model and training: speed"); it i
 CPU-backend flag and an experimental one, so ``SO3JAX_NO_YNN=1`` leaves it out.
 
 `restart_with_huge_pages` is the other process setting: glibc's malloc on transparent
-huge pages (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``). XLA's worker threads allocate and
-free the step's buffers from glibc's thread arenas, and the kernel faults their pages in
-4 KiB at a time on every step: 32,000 minor faults a step at batch 32 x 10, 237,000 at
-256 x 10. With the tunable, 400 and 800, and the step 1.11-1.18x faster
-(BUILD_NOTES.md, "Model and training: speed"). glibc reads its tunables once, when the
+huge pages (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``). Without it the kernel faults the
+memory of the step's buffers in 4 KiB at a time on every step: 32,000 minor faults a step
+at batch 32 x 10, 237,000 at 256 x 10 (why the pages are new each step is not settled:
+BUILD_NOTES.md, "Speed"). With the tunable, 400 and 800; the paper-architecture step
+1.11-1.18x faster, the pose-first amortisation 1.3-1.6x. glibc reads its tunables once, when the
 process starts, so the entry points restart themselves with it (``SO3JAX_NO_HUGE_PAGES=1``
 leaves the process as it is); the Makefile sets it for everything it runs.
 """
