@@ -1,6 +1,7 @@
 """Evaluates a trained run: ``python -m experiments.evaluate --workdir=DIR``.
 
     python -m experiments.evaluate --workdir=runs/cpu/uniform_prism/model [--checkpoint=best]
+        [--initial_state_fit_steps=N]
 
 Scores the train and test splits with the paper's 30-step rollout protocol (the frames
 are in so3jax/evaluate.py's docstring), writes ``DIR/eval.json`` and ``DIR/figures/``
@@ -26,6 +27,12 @@ from so3jax import command_line, report  # noqa: E402
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A run directory written by experiments.run.", required=True)
 _CHECKPOINT = flags.DEFINE_enum("checkpoint", "latest", ["latest", "best"], "Which checkpoint to evaluate.")
+_FIT_STEPS = flags.DEFINE_integer(
+    "initial_state_fit_steps",
+    None,
+    "Overrides the run's config.model.initial_state_fit_steps: Levenberg-Marquardt iterations fitting the "
+    "rollout's state to the conditioning frames' pixels (so3jax/state_fit.py; 0: the encodings' state).",
+)
 
 
 def main(argv):
@@ -34,7 +41,11 @@ def main(argv):
     command_line.quiet_orbax()
     try:
         result = report.evaluate_workdir(
-            _WORKDIR.value, checkpoint=_CHECKPOINT.value, defaults=default.get_config(), notify=print
+            _WORKDIR.value,
+            checkpoint=_CHECKPOINT.value,
+            defaults=default.get_config(),
+            initial_state_fit_steps=_FIT_STEPS.value,
+            notify=print,
         )
     except command_line.USER_ERRORS as error:
         command_line.exit_with(error)

@@ -148,6 +148,7 @@ def rollout(
     rtol: float = 1e-8,
     atol: float = 1e-8,
     substeps: int = 1,
+    forward_mode: bool = False,
 ) -> RigidBodyState:
     """Integrates the Lie-Poisson equations frame by frame with diffrax.
 
@@ -170,6 +171,8 @@ def rollout(
       rtol: relative tolerance of the adaptive solvers.
       atol: absolute tolerance of the adaptive solvers.
       substeps: RK4 steps a frame (a static Python int; RK4 only).
+      forward_mode: differentiate with ``jax.jvp`` / ``jax.jacfwd`` too (diffrax's
+        `DirectAdjoint`); the default's checkpointed adjoint supports reverse mode only.
 
     Returns:
       `RigidBodyState` with leaves of shape ``(num_steps + 1, 4)`` and
@@ -203,6 +206,7 @@ def rollout(
             stepsize_controller=controller,
             saveat=diffrax.SaveAt(t1=True),
             max_steps=max_steps,
+            adjoint=diffrax.DirectAdjoint() if forward_mode else diffrax.RecursiveCheckpointAdjoint(),
         )
         q, pi = jax.tree.map(lambda leaf: leaf[0], solution.ys)
         next_state = RigidBodyState(q=q / jnp.linalg.norm(q), pi=pi)

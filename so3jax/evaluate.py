@@ -13,7 +13,9 @@ A method conditions on the frames just before them and on nothing else:
   their encodings (`so3jax.model.initial_state_from_encodings`) and rolled out
   ``horizon + k - 1`` frames; an encoder with a context of ``m`` frames
   (`so3jax.model.ModelSpec.encoder_context`) also reads the ``m - 1`` frames before
-  each (`conditioning_frames`);
+  each (`conditioning_frames`). With ``ModelSpec.initial_state_fit_steps`` the state is
+  rolled back to the first of those conditioning frames and fitted to the pixels of all
+  of them through the decoder (`so3jax.state_fit`), then rolled out from there;
 - the LSTM on 9 frames, ``first - 9 .. first - 1``, then recursively on its own output;
 - the Neural ODE on 1 frame, ``first - 1``, integrated ``horizon`` frames;
 - reference rows: "repeat last frame" answers frame ``first - 1`` at every scored step,
@@ -41,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from so3jax import baselines, dynamics, inertia, model, so3
+from so3jax import baselines, dynamics, inertia, model, so3, state_fit
 
 # The paper's conditioning frames per method (appendix "Baselines"; the model needs 2,
 # or ModelSpec.initial_state_frames).
@@ -135,20 +137,25 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
     momenta = jnp.zeros((horizon + k, 3), frames.dtype)
     if spec.dynamics == "lie_poisson":
         inertia_tensor = inertia.spd_from_params(params["inertia"])
+        inverse_inertia = jnp.linalg.inv(inertia_tensor)
         start = model.initial_state_from_encodings(
             encoded[frame_of(first - k) : frame_of(first)], inertia_tensor, spec.frame_dt,
             solver=spec.solver, substeps=spec.rk4_substeps,
         )  # fmt: skip
+        begin = first - k  # the frame of `start`
+        if spec.initial_state_fit_steps:
+            start, begin = _fit_to_conditioning_frames(spec, variables, frames, start, inverse_inertia, first)
         states = dynamics.rollout(
             start.q,
             start.pi,
-            jnp.linalg.inv(inertia_tensor),
+            inverse_inertia,
             spec.frame_dt,
-            horizon + k - 1,
+            first + horizon - 1 - begin,
             solver=spec.solver,
             substeps=spec.rk4_substeps,
         )
-        predicted, momenta = so3.quaternion_to_rotation(states.q[k:]), states.pi
+        predicted = so3.quaternion_to_rotation(states.q[first - begin :])
+        momenta = states.pi[first - k - begin :]
     elif spec.dynamics == "lstm":
         conditioning = baselines.latent_from_rotation(
             encoded[frame_of(first - CONDITIONING_FRAMES["lstm"]) : frame_of(first)]
@@ -171,6 +178,30 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
         predicted_rotations=predicted,
         predicted_momenta=momenta,
     )
+
+
+def _fit_to_conditioning_frames(spec, variables, frames, start, inverse_inertia, first: int):
+    """``start`` (at frame ``first - k``) rolled back to the first conditioning frame, then
+    fitted to the pixels of all of them (`so3jax.state_fit`): returns the state and its frame.
+
+    The decoder renders with XLA's own layers (the same mathematics as the fast layers,
+    whose custom VJPs have no forward mode).
+    """
+    count = conditioning_frames(spec)
+    begin = first - count
+    back = count - spec.initial_state_frames
+    if back:
+        path = dynamics.rollout(
+            start.q, -start.pi, inverse_inertia, spec.frame_dt, back, solver=spec.solver, substeps=spec.rk4_substeps
+        )
+        start = dynamics.RigidBodyState(q=path.q[-1], pi=-path.pi[-1])
+    plain = dataclasses.replace(spec, conv_impl="xla", pool_impl="xla", conv_chunk_size=0)
+    fit = state_fit.fit_initial_state(
+        lambda rotations: model.decode(plain, variables, rotations, train=False)[0],
+        frames[begin:first], start, inverse_inertia, spec.frame_dt,
+        steps=spec.initial_state_fit_steps, solver=spec.solver, substeps=spec.rk4_substeps,
+    )  # fmt: skip
+    return fit.state, begin
 
 
 def frame_mse(a: jax.Array, b: jax.Array) -> jax.Array:

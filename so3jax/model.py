@@ -89,6 +89,10 @@ class ModelSpec:
         (`initial_state_from_encodings`; 2: the paper's ``pi_0 = J log(R_0^T R_1) / dt``).
         Each encoding is a few hundredths of a radian off, as much as the body turns in
         a frame, so two frames give a noisy rate; more average the noise out.
+      initial_state_fit_steps: Levenberg-Marquardt iterations that refine that state
+        against the pixels of the conditioning frames, through this decoder
+        (`so3jax.state_fit`; 0: the encodings' state, the paper's). Evaluation's rollouts
+        use it (`so3jax.evaluate`); training's windows keep the encodings' state.
     """
 
     image_size: int = 28
@@ -107,8 +111,23 @@ class ModelSpec:
     ray_decoder_octaves: int = 0
     encoder_context: int = 1
     initial_state_frames: int = 2
+    initial_state_fit_steps: int = 0
 
     def __post_init__(self):
+        if not (isinstance(self.initial_state_fit_steps, int) and self.initial_state_fit_steps >= 0):
+            raise ValueError(
+                f"initial_state_fit_steps must be a non-negative integer, got {self.initial_state_fit_steps!r}"
+            )
+        if self.initial_state_fit_steps and self.dynamics != "lie_poisson":
+            raise ValueError(
+                f"initial_state_fit_steps={self.initial_state_fit_steps} needs dynamics='lie_poisson' (the baselines "
+                f"have no rigid-body state), got {self.dynamics!r}"
+            )
+        if self.initial_state_fit_steps and self.unpool_with_ground_truth_indices:
+            raise ValueError(
+                "initial_state_fit_steps needs a decoder that draws a frame from a rotation alone; the leaky decoder "
+                "(unpool_with_ground_truth_indices) does not"
+            )
         if not (isinstance(self.initial_state_frames, int) and self.initial_state_frames >= 2):
             raise ValueError(
                 f"initial_state_frames must be an integer of at least 2, got {self.initial_state_frames!r}"

@@ -446,8 +446,8 @@ def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
     """A table row's name: the dynamics, the ablation, the departures from the paper, the leak.
 
     The departures named: a decoder other than the mirror, latent-term weights other than
-    the paper's, a context encoder, an initial state from more than two frames, a decoder
-    refit, and a window-length curriculum.
+    the paper's, a context encoder, an initial state from more than two frames, that state
+    fitted to the conditioning frames' pixels, a decoder refit, and a window-length curriculum.
 
     Args:
       spec: the run's model spec.
@@ -473,6 +473,9 @@ def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
         variants.append(f"{spec.encoder_context}-frame encoder")
     if spec.initial_state_frames != 2:
         variants.append(f"{spec.initial_state_frames}-frame initial state")
+    if spec.initial_state_fit_steps:
+        steps = spec.initial_state_fit_steps
+        variants.append(f"state fitted to the conditioning pixels ({steps} step{'s' if steps != 1 else ''})")
     if refit_steps > 0:
         variants.append(f"decoder refit {refit_steps} steps")
     if config.recipe.get("seq_len_curriculum", ""):
@@ -491,6 +494,7 @@ def evaluate_workdir(
     defaults: ml_collections.ConfigDict | None = None,
     show_progress: bool = True,
     chunk: int = 32,
+    initial_state_fit_steps: int | None = None,
     notify=logging.warning,
 ) -> dict:
     """Evaluates a trained run and writes ``eval.json`` and ``figures/`` into its workdir.
@@ -501,6 +505,9 @@ def evaluate_workdir(
       defaults: fills fields an older config.json lacks (`load_config`).
       show_progress: progress bars.
       chunk: trajectories per jitted call.
+      initial_state_fit_steps: overrides the run's ``config.model.initial_state_fit_steps``
+        (`so3jax.state_fit`: the rollout's state fitted to the conditioning pixels; it
+        changes no trained variable, so one checkpoint evaluates with and without).
       notify: receives the lines about skipped checkpoints and a torn metrics line.
 
     Returns:
@@ -512,6 +519,9 @@ def evaluate_workdir(
     """
     workdir = pathlib.Path(workdir)
     config = load_config(workdir, defaults)
+    if initial_state_fit_steps is not None:
+        config.model.initial_state_fit_steps = initial_state_fit_steps
+        train.validate_config(config)
     dataset = data.load_dataset(config.dataset.path)
     # The data the run trained on, or refuse: a dataset regenerated since is another one.
     # Only the fields config.json itself holds count (defaults are not what the run used).
@@ -567,6 +577,7 @@ def evaluate_workdir(
             "conditioning_frames": evaluate.conditioning_frames(spec),
             "encoder_context": spec.encoder_context,
             "initial_state_frames": spec.initial_state_frames,
+            "initial_state_fit_steps": spec.initial_state_fit_steps,
             "dynamics_parameter_count": baselines.parameter_count(dynamics_params),
             "loss_weights": {name: float(value) for name, value in config.loss_weights.items()},
         },

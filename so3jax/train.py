@@ -130,6 +130,19 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             f"config.model.initial_state_frames={state_frames} needs config.model.dynamics='lie_poisson' "
             f"(the baselines have no rigid-body state), got {config.model.dynamics!r}"
         )
+    fit_steps = config.model.get("initial_state_fit_steps", 0)
+    if not (isinstance(fit_steps, int) and fit_steps >= 0):
+        raise ValueError(f"config.model.initial_state_fit_steps must be a non-negative integer, got {fit_steps!r}")
+    if fit_steps and config.model.dynamics != "lie_poisson":
+        raise ValueError(
+            f"config.model.initial_state_fit_steps={fit_steps} needs config.model.dynamics='lie_poisson' "
+            f"(the baselines have no rigid-body state), got {config.model.dynamics!r}"
+        )
+    if fit_steps and config.model.unpool_with_ground_truth_indices:
+        raise ValueError(
+            "config.model.initial_state_fit_steps needs a decoder that draws a frame from a rotation alone; "
+            "config.model.unpool_with_ground_truth_indices (the leak) does not"
+        )
     if config.training.seq_len < state_frames + 1:
         raise ValueError(
             f"config.training.seq_len must be at least {state_frames + 1} ({state_frames} frames condition, 1 is "
@@ -245,6 +258,7 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         ray_decoder_octaves=int(config.model.ray_decoder_octaves),
         encoder_context=int(config.model.get("encoder_context", 1)),
         initial_state_frames=int(config.model.get("initial_state_frames", 2)),
+        initial_state_fit_steps=int(config.model.get("initial_state_fit_steps", 0)),
     )
 
 

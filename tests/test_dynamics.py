@@ -193,3 +193,20 @@ def test_rk4_substeps_keep_a_fast_rollout_on_the_float64_solution(x64):
     np.testing.assert_allclose(substepped.pi, quarter.pi[::4], atol=1e-9)
     with pytest.raises(ValueError, match="substeps"):
         dynamics.rollout(jnp.asarray(q0), jnp.asarray(pi0), jnp.asarray(inverse_inertia), 1.0, 9, substeps=0)
+
+
+def test_the_forward_mode_rollout_is_the_same_solve_and_its_jacobian_matches_reverse_mode(x64):
+    q0, pi0 = initial_state(3)
+    inverse = jnp.asarray(PRISM_INVERSE_INERTIA)
+
+    def final(pi, forward_mode):
+        states = dynamics.rollout(jnp.asarray(q0), pi, inverse, DT, 5, substeps=2, forward_mode=forward_mode)
+        return jnp.concatenate([states.q[-1], states.pi[-1]])
+
+    pi = jnp.asarray(pi0)
+    np.testing.assert_array_equal(final(pi, True), final(pi, False))
+    np.testing.assert_allclose(
+        jax.jacfwd(lambda p: final(p, True))(pi), jax.jacrev(lambda p: final(p, False))(pi), rtol=1e-10, atol=1e-12
+    )
+    with pytest.raises(TypeError, match="forward-mode"):
+        jax.jacfwd(lambda p: final(p, False))(pi)

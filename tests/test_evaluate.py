@@ -169,8 +169,10 @@ def evaluated_workdir(tmp_path_factory):
         f"--config.dataset.path={root / 'data'}",
     ]  # fmt: skip
     subprocess.run(run, cwd=REPO, check=True, capture_output=True)
+    # With the rollout's state fitted to the conditioning pixels: one step, the run's own
+    # config says none (the flag overrides it).
     evaluation = subprocess.run(
-        [sys.executable, "-m", "experiments.evaluate", f"--workdir={workdir}"],
+        [sys.executable, "-m", "experiments.evaluate", f"--workdir={workdir}", "--initial_state_fit_steps=1"],
         cwd=REPO, check=True, capture_output=True, text=True,
     )  # fmt: skip
     return workdir, evaluation.stdout
@@ -227,7 +229,21 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     # The validation split's latent report (what recipes are chosen on) has the same keys.
     assert set(result["latent_val"]) == set(result["latent"])
     assert result["latent_val"]["inertia"]["learned_normalised_moments"] == inertia["learned_normalised_moments"]
-    assert "Ours (Lie-Poisson) at step 8 (latest); 6 dynamics parameters, 2 conditioning frames" in stdout
+    assert (
+        "Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step)) at step 8 (latest); "
+        "6 dynamics parameters, 2 conditioning frames" in stdout
+    )
+    assert (
+        result["method"]["initial_state_fit_steps"] == 1 and result["config"]["model"]["initial_state_fit_steps"] == 1
+    )
+
+
+def test_a_bad_fit_override_is_named_before_the_evaluation_starts(evaluated_workdir):
+    workdir, _ = evaluated_workdir
+    before = (workdir / "eval.json").read_bytes()
+    with pytest.raises(ValueError, match=r"config\.model\.initial_state_fit_steps must be a non-negative integer"):
+        report.evaluate_workdir(workdir, initial_state_fit_steps=-3)
+    assert (workdir / "eval.json").read_bytes() == before
 
 
 def test_every_figure_is_a_valid_non_empty_image(evaluated_workdir):
@@ -263,7 +279,7 @@ def test_the_table_prints_the_run_with_reference_rows(evaluated_workdir):
     ).stdout  # fmt: skip
     result = json.loads((workdir / "eval.json").read_text())
     test_row = result["pixel_mse"]["test"]["prediction"]
-    assert "| Ours (Lie-Poisson) | " in table
+    assert "| Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step)) | " in table
     assert f"{test_row['mean']:.2f} ± {test_row['std']:.2f}" in table
     assert "repeat last conditioning frame (reference)" in table and "mean training image (reference)" in table
     assert "Ablation" in table and "Latent space" in table
@@ -459,6 +475,12 @@ def test_a_run_s_label_names_each_departure_from_the_paper():
     assert label == "Ours (Lie-Poisson) (5-frame encoder, 5-frame initial state)"
     label = report.method_label(model.ModelSpec(encoder_context=5), default.get_config(), refit_steps=3000)
     assert label == "Ours (Lie-Poisson) (5-frame encoder, decoder refit 3000 steps)"
+    label = report.method_label(
+        model.ModelSpec(encoder_context=5, initial_state_frames=5, initial_state_fit_steps=5), default.get_config()
+    )
+    assert label == (
+        "Ours (Lie-Poisson) (5-frame encoder, 5-frame initial state, state fitted to the conditioning pixels (5 steps))"
+    )
 
 
 def _old_workdir(tmp_path, **removed):

@@ -115,6 +115,8 @@ def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_pat
         # Frames 7 and 8 condition the rollout scored from frame 9: 9 frames of context would reach frame 9.
         ("model.encoder_context", 9, r"\(9\) needs 10 frames before the first scored one"),
         ("model.initial_state_frames", 1, "must be an integer of at least 2"),
+        ("model.initial_state_fit_steps", -1, "must be a non-negative integer"),
+        ("model.initial_state_fit_steps", 2.5, "must be a non-negative integer"),
     ],
 )
 def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_path, field, value, message):
@@ -223,6 +225,12 @@ def test_an_initial_state_of_more_frames_than_the_windows_or_the_protocol_give_i
     )
     with pytest.raises(ValueError, match=r"initial_state_frames=3 needs config\.model\.dynamics='lie_poisson'"):
         train.validate_config(make_config(tiny_dataset, model__dynamics="lstm", model__initial_state_frames=3))
+    with pytest.raises(ValueError, match=r"initial_state_fit_steps=4 needs config\.model\.dynamics='lie_poisson'"):
+        train.validate_config(make_config(tiny_dataset, model__dynamics="lstm", model__initial_state_fit_steps=4))
+    with pytest.raises(ValueError, match=r"initial_state_fit_steps needs a decoder that draws a frame from a rotation"):
+        train.validate_config(
+            make_config(tiny_dataset, model__unpool_with_ground_truth_indices=True, model__initial_state_fit_steps=4)
+        )
 
 
 def test_a_window_longer_than_the_trajectories_names_seq_len(tiny_dataset, tmp_path):

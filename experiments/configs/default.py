@@ -84,6 +84,10 @@ def get_config() -> ml_collections.ConfigDict:
     # (so3jax/model.py; 2: the paper's pi_0 = J log(R_0^T R_1) / dt). Also the frames the
     # evaluation conditions on (so3jax/evaluate.py).
     config.model.initial_state_frames = 2
+    # Levenberg-Marquardt iterations that refine that state against the pixels of the
+    # conditioning frames, rendered through the decoder from the state's rollout
+    # (so3jax/state_fit.py; evaluation only, 0: the paper's state from the encodings).
+    config.model.initial_state_fit_steps = 0
     # "lie_poisson" (the model) or the paper's baselines "lstm" and "neural_ode"
     # (so3jax/baselines.py; configs lstm.py and neural_ode.py).
     config.model.dynamics = "lie_poisson"

@@ -56,6 +56,11 @@ def get_config(preset: str = "uniform_prism"):
     # 22.53 against 31.04 with the paper's two frames, floor 6.11 against 6.23;
     # BUILD_NOTES.md, "An initial state from five encodings").
     config.model.initial_state_frames = 5
+    # At evaluation, that state refined against the nine conditioning frames' pixels through
+    # the decoder (so3jax/state_fit.py). Chosen on validation (uniform prism, the decoder
+    # refit's variables: 30-step MSE 22.76 -> 9.13, 9.17 and 9.16 at 3, 5 and 8 iterations;
+    # 5 for bodies that converge slower; BUILD_NOTES.md, "The state fitted to the pixels").
+    config.model.initial_state_fit_steps = 5
     # After the fine-tuning, the decoder alone on the encoder's own rotations
     # (so3jax/decoder_refit.py; 96 s). Chosen on validation (uniform prism: floor 6.11 ->
     # 4.96 at 3000 steps, 4.73 at 6000, for a 30-step MSE 1.0 % and 0.8 % higher;

@@ -33,6 +33,7 @@ def get_config():
     config.pose_init.amortise_encoder_steps = 0
     config.pose_init.relabel_rounds = 0
     config.model.initial_state_frames = 2
+    config.model.initial_state_fit_steps = 0
     config.decoder_refit.steps = 0
     config.training.num_steps = QUICKSTART_STEPS
     config.training.eval_every = 100
