@@ -346,10 +346,15 @@ def _figures(
     scored_encodings = result.encoded_rotations[:, first - spec.context_frames : count - spec.context_frames]
     shown = test_index[:STRIP_TRAJECTORIES]
     frames = np.asarray(dataset.images[shown][:, :count], np.float32) / 255.0
-    rollouts = jax.jit(jax.vmap(lambda v, f: evaluate.rollout_trajectory(spec, v, f, protocol), in_axes=(None, 0)))(
-        variables, frames
-    )
-    predictions = np.asarray(rollouts.predictions)
+    if spec.unpool_with_ground_truth_indices:  # the leak unpools with the true frames' indices: roll out again
+        rollouts = jax.jit(
+            jax.vmap(lambda v, f: evaluate.rollout_trajectory(spec, v, f, protocol), in_axes=(None, 0))
+        )(variables, frames)
+        predictions = np.asarray(rollouts.predictions)
+    else:  # the evaluation's own predicted rotations, decoded (no second rollout, fit or compile of them)
+        rotations = jnp.asarray(result.predicted_rotations[: len(shown)].reshape(-1, 3, 3))
+        decoded, _ = jax.jit(lambda v, r: model.decode(spec, v, r, train=False))(variables, rotations)
+        predictions = np.asarray(decoded).reshape(len(shown), protocol.horizon, *frames.shape[2:])
     columns = np.arange(0, protocol.horizon, STRIP_EVERY)
     written = {
         "prediction_strip": figures.save_image_strip(

@@ -33,8 +33,11 @@ def get_config():
     config.pose_init.amortise_encoder_steps = 0
     config.pose_init.relabel_rounds = 0
     config.model.initial_state_frames = 2
-    config.model.initial_state_fit_steps = 0
     config.decoder_refit.steps = 0
+    # The rollout's state fitted to the two conditioning frames' pixels at evaluation, as in
+    # pose.py (so3jax/state_fit.py). Chosen on validation: evaluated on one quickstart
+    # checkpoint, the 30-step MSE 44.38 -> 23.02 (README.md, "Two commands").
+    config.model.initial_state_fit_steps = 5
     config.training.num_steps = QUICKSTART_STEPS
     config.training.eval_every = 100
     config.training.checkpoint_every = 100
