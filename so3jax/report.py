@@ -347,9 +347,9 @@ def _figures(
     shown = test_index[:STRIP_TRAJECTORIES]
     frames = np.asarray(dataset.images[shown][:, :count], np.float32) / 255.0
     if spec.unpool_with_ground_truth_indices:  # the leak unpools with the true frames' indices: roll out again
-        rollouts = jax.jit(
-            jax.vmap(lambda v, f: evaluate.rollout_trajectory(spec, v, f, protocol), in_axes=(None, 0))
-        )(variables, frames)
+        rollouts = jax.jit(jax.vmap(lambda v, f: evaluate.rollout_trajectory(spec, v, f, protocol), in_axes=(None, 0)))(
+            variables, frames
+        )
         predictions = np.asarray(rollouts.predictions)
     else:  # the evaluation's own predicted rotations, decoded (no second rollout, fit or compile of them)
         rotations = jnp.asarray(result.predicted_rotations[: len(shown)].reshape(-1, 3, 3))
