@@ -109,28 +109,33 @@ def fit_initial_state(
         return jnp.sum(residual(theta) ** 2)
 
     def iteration(carry, _):
-        theta, damping, current = carry
-        jacobian = jax.jacfwd(residual)(theta)  # (pixels, 6)
-        normal = jacobian.T @ jacobian
-        gradient = jacobian.T @ residual(theta)
+        theta, damping = carry
+        # The residual and its six directional derivatives in one pass (the Jacobian's columns).
+        values, columns = jax.vmap(lambda tangent: jax.jvp(residual, (theta,), (tangent,)), out_axes=(None, 1))(
+            jnp.eye(6, dtype=theta.dtype)
+        )
+        current = jnp.sum(values**2)
+        normal = columns.T @ columns
+        gradient = columns.T @ values
         # Marquardt's scaling, with a floor for a direction the frames do not see.
         scaled = normal + damping * jnp.diag(jnp.diag(normal) + 1e-12 * jnp.trace(normal) + 1e-30)
         trial = theta + jnp.linalg.solve(scaled, -gradient)
         trial_cost = cost(trial)
         better = trial_cost < current  # a NaN trial is never better
-        cost_now = jnp.where(better, trial_cost, current)
         return (
-            jnp.where(better, trial, theta),
-            jnp.where(better, damping * _ACCEPT, damping * _REJECT),
-            cost_now,
-        ), cost_now
+            (jnp.where(better, trial, theta), jnp.where(better, damping * _ACCEPT, damping * _REJECT)),
+            (current, jnp.where(better, trial_cost, current)),
+        )
 
     theta = jnp.zeros(6, frames.dtype)
-    initial_cost = cost(theta)
-    (theta, _, final_cost), history = jax.lax.scan(
-        iteration, (theta, jnp.asarray(INITIAL_DAMPING, frames.dtype), initial_cost), None, length=int(steps)
-    )
-    fitted = state(theta)
     if steps == 0:
-        fitted = dynamics.RigidBodyState(q=start.q, pi=start.pi)
-    return StateFit(state=fitted, cost=final_cost, initial_cost=initial_cost, history=history)
+        return StateFit(
+            state=dynamics.RigidBodyState(q=start.q, pi=start.pi),
+            cost=cost(theta),
+            initial_cost=cost(theta),
+            history=jnp.zeros((0,), frames.dtype),
+        )
+    (theta, _), (before, history) = jax.lax.scan(
+        iteration, (theta, jnp.asarray(INITIAL_DAMPING, frames.dtype)), None, length=int(steps)
+    )
+    return StateFit(state=state(theta), cost=history[-1], initial_cost=before[0], history=history)

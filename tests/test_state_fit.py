@@ -79,7 +79,8 @@ def test_the_cost_never_rises_and_zero_steps_return_the_start(x64):
     guess = perturbed(path[0], omega, np.eye(3), angle=0.6, rate_factor=0.5, seed=2)
     fit = state_fit.fit_initial_state(render, frames, guess, jnp.eye(3), 1.0, steps=8)
     costs = np.concatenate([[float(fit.initial_cost)], np.asarray(fit.history)])
-    assert np.all(np.diff(costs) <= 0) and costs[-1] < 0.5 * costs[0]
+    # (a rejected step keeps the cost; recomputed at the kept state it may move in the last digit)
+    assert np.all(np.diff(costs) <= 1e-12 * costs[0]) and costs[-1] < 0.5 * costs[0]
     assert float(fit.cost) == costs[-1]
     # The history is the cost of the state returned after each number of steps.
     three = state_fit.fit_initial_state(render, frames, guess, jnp.eye(3), 1.0, steps=3)
