@@ -62,10 +62,11 @@ def get_config(preset: str = "uniform_prism"):
     # 5 for bodies that converge slower; BUILD_NOTES.md, "The state fitted to the pixels").
     config.model.initial_state_fit_steps = 5
     # After the fine-tuning, the decoder alone on the encoder's own rotations
-    # (so3jax/decoder_refit.py; 96 s). Chosen on validation (uniform prism: floor 6.11 ->
-    # 4.96 at 3000 steps, 4.73 at 6000, for a 30-step MSE 1.0 % and 0.8 % higher;
-    # BUILD_NOTES.md, "The decoder refit").
-    config.decoder_refit.steps = 3000
+    # (so3jax/decoder_refit.py; about 5 minutes). Chosen on validation (nu prism, with the
+    # state fitted to the pixels: floor 5.43, 5.21 and 4.93 at 3000, 6000 and 12000 steps,
+    # 30-step MSE 9.10, 8.97 and 8.40; longer did not fit the 60-minute budget's margin;
+    # BUILD_NOTES.md, "The state fitted to the pixels").
+    config.decoder_refit.steps = 12000
     config.optimizer.learning_rate_networks = 3e-4
     config.optimizer.learning_rate_dynamics = 3e-4
     config.optimizer.lr_warmup_steps = 100
