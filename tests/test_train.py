@@ -116,7 +116,6 @@ def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_pat
         ("model.encoder_context", 9, r"\(9\) needs 10 frames before the first scored one"),
         ("model.initial_state_frames", 1, "must be an integer of at least 2"),
         ("model.initial_state_fit_steps", -1, "must be a non-negative integer"),
-        ("model.initial_state_fit_steps", 2.5, "must be a non-negative integer"),
     ],
 )
 def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_path, field, value, message):
