@@ -62,7 +62,7 @@ def get_config(preset: str = "uniform_prism"):
     # 5 for bodies that converge slower; BUILD_NOTES.md, "The state fitted to the pixels").
     config.model.initial_state_fit_steps = 5
     # After the fine-tuning, the decoder alone on the encoder's own rotations
-    # (so3jax/decoder_refit.py; about 5 minutes). Chosen on validation (nu prism, with the
+    # (so3jax/decoder_refit.py; 515 s with the cores shared). Chosen on validation (nu prism, with the
     # state fitted to the pixels: floor 5.43, 5.21 and 4.93 at 3000, 6000 and 12000 steps,
     # 30-step MSE 9.10, 8.97 and 8.40; longer did not fit the 60-minute budget's margin;
     # BUILD_NOTES.md, "The state fitted to the pixels").
