@@ -138,13 +138,14 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
     if spec.dynamics == "lie_poisson":
         inertia_tensor = inertia.spd_from_params(params["inertia"])
         inverse_inertia = jnp.linalg.inv(inertia_tensor)
+        # The fit starts at the first conditioning frame; without it the state is at frame first - k.
+        begin = first - conditioning_frames(spec) if spec.initial_state_fit_steps else first - k
         start = model.initial_state_from_encodings(
             encoded[frame_of(first - k) : frame_of(first)], inertia_tensor, spec.frame_dt,
-            solver=spec.solver, substeps=spec.rk4_substeps,
+            solver=spec.solver, substeps=spec.rk4_substeps, frames_before=first - k - begin,
         )  # fmt: skip
-        begin = first - k  # the frame of `start`
         if spec.initial_state_fit_steps:
-            start, begin = _fit_to_conditioning_frames(spec, variables, frames, start, inverse_inertia, first)
+            start = _fit_to_conditioning_frames(spec, variables, frames[begin:first], start, inverse_inertia)
         states = dynamics.rollout(
             start.q,
             start.pi,
@@ -180,28 +181,20 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
     )
 
 
-def _fit_to_conditioning_frames(spec, variables, frames, start, inverse_inertia, first: int):
-    """``start`` (at frame ``first - k``) rolled back to the first conditioning frame, then
-    fitted to the pixels of all of them (`so3jax.state_fit`): returns the state and its frame.
+def _fit_to_conditioning_frames(spec, variables, frames, start, inverse_inertia):
+    """``start``, the state at the first of the conditioning ``frames``, fitted to the
+    pixels of all of them (`so3jax.state_fit`).
 
     The decoder renders with XLA's own layers (the same mathematics as the fast layers,
     whose custom VJPs have no forward mode).
     """
-    count = conditioning_frames(spec)
-    begin = first - count
-    back = count - spec.initial_state_frames
-    if back:
-        path = dynamics.rollout(
-            start.q, -start.pi, inverse_inertia, spec.frame_dt, back, solver=spec.solver, substeps=spec.rk4_substeps
-        )
-        start = dynamics.RigidBodyState(q=path.q[-1], pi=-path.pi[-1])
     plain = dataclasses.replace(spec, conv_impl="xla", pool_impl="xla", conv_chunk_size=0)
     fit = state_fit.fit_initial_state(
         lambda rotations: model.decode(plain, variables, rotations, train=False)[0],
-        frames[begin:first], start, inverse_inertia, spec.frame_dt,
+        frames, start, inverse_inertia, spec.frame_dt,
         steps=spec.initial_state_fit_steps, solver=spec.solver, substeps=spec.rk4_substeps,
     )  # fmt: skip
-    return fit.state, begin
+    return fit.state
 
 
 def frame_mse(a: jax.Array, b: jax.Array) -> jax.Array:

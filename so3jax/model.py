@@ -397,7 +397,7 @@ def slope_weights(count: int) -> np.ndarray:
 
 
 def initial_state_from_encodings(
-    rotations, inertia_tensor, frame_dt: float, *, solver: str = "rk4", substeps: int = 1
+    rotations, inertia_tensor, frame_dt: float, *, solver: str = "rk4", substeps: int = 1, frames_before: int = 0
 ) -> dynamics.RigidBodyState:
     """``(q_0, pi_0)`` at the first of ``k`` consecutive rotations, from all ``k``.
 
@@ -422,28 +422,35 @@ def initial_state_from_encodings(
       frame_dt: time between the frames.
       solver: `so3jax.dynamics.rollout` solver of the roll back.
       substeps: RK4 steps a frame of the roll back.
+      frames_before: the state is returned this many frames before the first rotation,
+        rolled back in one pass (`so3jax.evaluate` starts its fit to the conditioning
+        pixels there).
 
     Returns:
-      The state at the first of the rotations.
+      The state at the first of the rotations, or ``frames_before`` frames before it.
     """
     count = rotations.shape[-3]
-    if count == 2:
-        return initial_state(rotations[..., 0, :, :], rotations[..., 1, :, :], inertia_tensor, frame_dt)
     leading = rotations.shape[:-3]
     rotations = rotations.reshape(-1, count, 3, 3)
-    first = rotations[:, 0]
-    tangent = so3.log(jnp.swapaxes(first, -1, -2)[:, None] @ rotations)  # (n, k, 3); x_0 = 0
-    weights = jnp.asarray(slope_weights(count), rotations.dtype)
-    rate = jnp.einsum("j,njc->nc", weights, tangent) / frame_dt
-    centre = first @ so3.exp(tangent.mean(axis=1))
-    half = (count - 1) / 2
-    back = jax.vmap(
-        lambda q, pi: dynamics.rollout(
-            q, -pi, jnp.linalg.inv(inertia_tensor), half * frame_dt, 1,
-            solver=solver, substeps=math.ceil(substeps * half) if solver == "rk4" else 1,
-        )
-    )(so3.rotation_to_quaternion(centre), rate @ inertia_tensor.T)  # fmt: skip
-    q, pi = back.q[:, -1], -back.pi[:, -1]
+    if count == 2:
+        start = initial_state(rotations[:, 0], rotations[:, 1], inertia_tensor, frame_dt)
+        q, pi, span = start.q, start.pi, frames_before
+    else:
+        first = rotations[:, 0]
+        tangent = so3.log(jnp.swapaxes(first, -1, -2)[:, None] @ rotations)  # (n, k, 3); x_0 = 0
+        weights = jnp.asarray(slope_weights(count), rotations.dtype)
+        rate = jnp.einsum("j,njc->nc", weights, tangent) / frame_dt
+        centre = first @ so3.exp(tangent.mean(axis=1))
+        q, pi = so3.rotation_to_quaternion(centre), rate @ inertia_tensor.T
+        span = (count - 1) / 2 + frames_before  # frames from the centre back to the state
+    if span:
+        back = jax.vmap(
+            lambda q, pi: dynamics.rollout(
+                q, -pi, jnp.linalg.inv(inertia_tensor), span * frame_dt, 1,
+                solver=solver, substeps=math.ceil(substeps * span) if solver == "rk4" else 1,
+            )
+        )(q, pi)  # fmt: skip
+        q, pi = back.q[:, -1], -back.pi[:, -1]
     return dynamics.RigidBodyState(q=q.reshape(*leading, 4), pi=pi.reshape(*leading, 3))
 
 

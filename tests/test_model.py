@@ -129,6 +129,29 @@ def test_the_k_frame_initial_state_is_exact_on_a_constant_body_rate(x64, count, 
     np.testing.assert_allclose(state.pi, inertia_tensor @ omega, atol=1e-10)
 
 
+@pytest.mark.parametrize(
+    ("count", "inertia_tensor", "omega"),
+    [
+        (2, 1.3 * np.eye(3), np.array([0.4, -0.9, 0.6])),
+        (5, 1.3 * np.eye(3), np.array([0.4, -0.9, 0.6])),
+        (5, np.diag([0.5, 1.1, 1.4]), np.array([0.0, 1.2, 0.0])),
+    ],
+)
+def test_the_initial_state_frames_before_the_first_rotation_continues_the_path_backwards(
+    x64, count, inertia_tensor, omega
+):
+    # On a constant body rate the state m frames before R_0 is R_0 exp(-m dt hat(Omega)), pi unchanged.
+    dt, before = 0.07, 4
+    start = ScipyRotation.random(random_state=10 + count)
+    path = [(start * ScipyRotation.from_rotvec(j * dt * omega)).as_matrix() for j in range(count)]
+    state = model.initial_state_from_encodings(
+        jnp.asarray(np.stack(path)), jnp.asarray(inertia_tensor), dt, substeps=8, frames_before=before
+    )
+    expected = start * ScipyRotation.from_rotvec(-before * dt * omega)
+    _same_rotation(state.q, expected.as_quat(scalar_first=True), atol=1e-9)
+    np.testing.assert_allclose(state.pi, inertia_tensor @ omega, atol=1e-10)
+
+
 def test_the_k_frame_initial_state_is_the_least_squares_line_through_the_tangent_space(x64):
     # Against numpy's least squares on scipy's rotation vectors, for rotations off any
     # geodesic; J = I keeps the rate constant, so the roll back from the centre is exp(-c b).
