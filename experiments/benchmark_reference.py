@@ -68,9 +68,8 @@ def _pin_threads() -> int:
 
 
 _CORES = _pin_threads()
-if __name__ == "__main__":
-    xla_cpu.restart_with_huge_pages()  # first: malloc on huge pages (experiments/xla_cpu.py)
-xla_cpu.add_training_flags()
+# Before jax is imported: malloc on huge pages and XLA's training flags (experiments/xla_cpu.py).
+xla_cpu.prepare_process(__name__)
 
 import json  # noqa: E402
 import pathlib  # noqa: E402

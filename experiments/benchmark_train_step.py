@@ -21,9 +21,8 @@ float32 1024^3 ``jnp.dot``, as a yardstick of what the machine can do.
 
 from experiments import xla_cpu
 
-if __name__ == "__main__":
-    xla_cpu.restart_with_huge_pages()  # first: malloc on huge pages (experiments/xla_cpu.py)
-xla_cpu.add_training_flags()  # before jax is imported, as experiments.run
+# Before jax is imported: malloc on huge pages and XLA's training flags (experiments/xla_cpu.py).
+xla_cpu.prepare_process(__name__)
 
 import os  # noqa: E402
 import statistics  # noqa: E402

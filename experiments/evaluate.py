@@ -15,10 +15,8 @@ import os
 
 from experiments import xla_cpu
 
-if __name__ == "__main__":
-    xla_cpu.restart_with_huge_pages()  # first: malloc on huge pages (experiments/xla_cpu.py)
-# The same XLA CPU flags as experiments.run, before jax is imported.
-xla_cpu.add_training_flags()
+# Before jax is imported: malloc on huge pages and XLA's training flags (experiments/xla_cpu.py).
+xla_cpu.prepare_process(__name__)
 
 from absl import app, flags, logging  # noqa: E402
 

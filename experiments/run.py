@@ -21,10 +21,8 @@ import pathlib
 
 from experiments import xla_cpu
 
-if __name__ == "__main__":
-    xla_cpu.restart_with_huge_pages()  # first: malloc on huge pages (experiments/xla_cpu.py)
-# Before jax is imported: XLA reads its flags once (experiments/xla_cpu.py).
-xla_cpu.add_training_flags()
+# Before jax is imported: malloc on huge pages and XLA's training flags (experiments/xla_cpu.py).
+xla_cpu.prepare_process(__name__)
 
 import jax  # noqa: E402
 from absl import app, flags, logging  # noqa: E402

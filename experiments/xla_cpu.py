@@ -62,3 +62,18 @@ def restart_with_huge_pages() -> None:
     if wanted != current:
         os.environ["GLIBC_TUNABLES"] = wanted
         os.execv(sys.executable, [sys.executable, *sys.orig_argv[1:]])
+
+
+def prepare_process(module_name: str) -> None:
+    """An entry point's first call, before its first ``import jax``.
+
+    As ``__main__`` the process restarts once with malloc on huge pages
+    (`restart_with_huge_pages`); imported too (by a test or another entry point), the
+    training flags are added to ``XLA_FLAGS`` (`add_training_flags`).
+
+    Args:
+      module_name: the caller's ``__name__``.
+    """
+    if module_name == "__main__":
+        restart_with_huge_pages()
+    add_training_flags()

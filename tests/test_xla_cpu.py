@@ -122,3 +122,26 @@ def test_restart_with_huge_pages_re_executes_once_with_the_same_command_line(ext
         check=True,
     )  # fmt: skip
     assert result.stdout.splitlines() == [f"{expected!r} ['--an-argument']"]  # one process printed, argv kept
+
+
+_PREPARE = """
+import os, sys
+from experiments import xla_cpu
+xla_cpu.prepare_process(sys.argv[1])
+started = open("/proc/self/environ", "rb").read().replace(b"\\0glibc.", b":glibc.").split(b"\\0")
+print([entry.decode() for entry in started if entry.startswith(b"GLIBC_TUNABLES=")], xla_cpu.YNN_FLAG in os.environ["XLA_FLAGS"])
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc", reason="glibc only")
+@pytest.mark.parametrize(
+    ("module_name", "expected"), [("__main__", ["GLIBC_TUNABLES=glibc.malloc.hugetlb=1"]), ("experiments.run", [])]
+)
+def test_prepare_process_restarts_only_as_main_and_adds_the_training_flags_either_way(module_name, expected):
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "SO3JAX_NO_HUGE_PAGES", "SO3JAX_NO_YNN")}
+    env["XLA_FLAGS"] = ""
+    result = subprocess.run(
+        [sys.executable, "-c", _PREPARE, module_name], env=env, cwd=os.getcwd(), capture_output=True, text=True,
+        check=True,
+    )  # fmt: skip
+    assert result.stdout.splitlines() == [f"{expected!r} True"]
