@@ -32,6 +32,11 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 # backend; inherited by the tests' subprocesses. Training and the benchmarks keep O3.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+# XLA CPU's older loop emitter for fused elementwise code instead of its MLIR fusion
+# emitters: the same HLO again, and the test config's train step compiles in 7 s against
+# 16 s (BUILD_NOTES.md, "Reliability"). A flag of jaxlib 0.10 (constraints.txt pins it).
+if "xla_cpu_use_fusion_emitters" not in os.environ["XLA_FLAGS"]:
+    os.environ["XLA_FLAGS"] += " --xla_cpu_use_fusion_emitters=false"
 
 # Runs of the same config in one test run (resume tests, subprocesses) compile identical
 # programs; one persistent compilation cache for the whole run compiles each of them once.
