@@ -92,13 +92,21 @@ def test_huge_page_tunables_add_the_tunable_once_and_keep_the_users():
 # Prints the environment the running program image started with (/proc/self/environ: a
 # change to os.environ without a re-exec does not show there) and the command's argument.
 # glibc parses GLIBC_TUNABLES in place, its ':' separators turned into NULs: put back.
-_RESTART = """
+_STARTED_TUNABLES = """
+started = open("/proc/self/environ", "rb").read().replace(b"\\0glibc.", b":glibc.").split(b"\\0")
+tunables = [entry.decode() for entry in started if entry.startswith(b"GLIBC_TUNABLES=")]
+"""
+_RESTART = (
+    """
 import sys
 from experiments import xla_cpu
 xla_cpu.restart_with_huge_pages()
-started = open("/proc/self/environ", "rb").read().replace(b"\\0glibc.", b":glibc.").split(b"\\0")
-print([entry.decode() for entry in started if entry.startswith(b"GLIBC_TUNABLES=")], sys.argv[1:])
 """
+    + _STARTED_TUNABLES
+    + """
+print(tunables, sys.argv[1:])
+"""
+)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc", reason="glibc only")
@@ -124,13 +132,17 @@ def test_restart_with_huge_pages_re_executes_once_with_the_same_command_line(ext
     assert result.stdout.splitlines() == [f"{expected!r} ['--an-argument']"]  # one process printed, argv kept
 
 
-_PREPARE = """
+_PREPARE = (
+    """
 import os, sys
 from experiments import xla_cpu
 xla_cpu.prepare_process(sys.argv[1])
-started = open("/proc/self/environ", "rb").read().replace(b"\\0glibc.", b":glibc.").split(b"\\0")
-print([entry.decode() for entry in started if entry.startswith(b"GLIBC_TUNABLES=")], xla_cpu.YNN_FLAG in os.environ["XLA_FLAGS"])
 """
+    + _STARTED_TUNABLES
+    + """
+print(tunables, xla_cpu.YNN_FLAG in os.environ["XLA_FLAGS"])
+"""
+)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc", reason="glibc only")
