@@ -2,6 +2,8 @@
 
     python -m experiments.decoder_capacity --dataset=data/uniform_prism_mujoco_n1000_t100_s28_seed0 \
         --decoder_kind=ray --steps=1000
+    python -m experiments.decoder_capacity --dataset=data/uniform_prism_mujoco_n1000_t100_s28_seed0 \
+        --input_octaves=4 --steps=3000 --batch_size=64 --schedule=cosine --report_every=500
 
 Trains the decoder alone on ``(R_t, I_t)`` pairs of the training split, with the true
 ``R_t`` as its input (the body frame is then the dataset's), and prints the validation
@@ -30,7 +32,13 @@ _BATCH = flags.DEFINE_integer("batch_size", 160, "frames a step (the train step'
 _WIDTH = flags.DEFINE_integer("ray_width", 64, "ray decoder: hidden units")
 _DEPTH = flags.DEFINE_integer("ray_depth", 3, "ray decoder: hidden layers")
 _OCTAVES = flags.DEFINE_integer("ray_octaves", 0, "ray decoder: Fourier octaves")
+_INPUT_OCTAVES = flags.DEFINE_integer(
+    "input_octaves", 0, "mirror decoder: Fourier octaves of its six inputs (config.model.decoder_input_octaves)"
+)
 _LR = flags.DEFINE_float("learning_rate", 1e-3, "Adam learning rate")
+_SCHEDULE = flags.DEFINE_enum(
+    "schedule", "constant", ["constant", "cosine"], "Adam step: constant, or a cosine decay to 1 %"
+)
 _EVERY = flags.DEFINE_integer("report_every", 250, "steps between validation reports")
 
 
@@ -48,6 +56,7 @@ def main(argv):
     spec = model.ModelSpec(
         image_size=size, decoder_kind=_KIND.value, conv_impl="matmul_vjp", conv_chunk_size=80,
         ray_decoder_width=_WIDTH.value, ray_decoder_depth=_DEPTH.value, ray_decoder_octaves=_OCTAVES.value,
+        decoder_input_octaves=_INPUT_OCTAVES.value,
     )  # fmt: skip
     _, decoder = model.networks(spec)
     train_images = dataset.images[splits["train"]].reshape(-1, size, size, 3)
@@ -62,7 +71,8 @@ def main(argv):
 
     variables = decoder.init(jax.random.key(0), val_latents[:2], train=False)
     params, stats = variables["params"], variables.get("batch_stats", {})
-    optimizer = optax.adam(_LR.value)
+    schedule = optax.cosine_decay_schedule(_LR.value, _STEPS.value, alpha=0.01)
+    optimizer = optax.adam(schedule if _SCHEDULE.value == "cosine" else _LR.value)
     opt_state = optimizer.init(params)
 
     @jax.jit

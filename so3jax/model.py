@@ -81,6 +81,9 @@ class ModelSpec:
       ray_decoder_width: hidden units a layer of the ray decoder.
       ray_decoder_depth: hidden layers of the ray decoder.
       ray_decoder_octaves: Fourier-feature octaves of the ray decoder's inputs (0: none).
+      decoder_input_octaves: Fourier-feature octaves of the mirror decoder's six inputs
+        (`so3jax.networks.Decoder`'s ``input_octaves``; 0: none, the paper's decoder). The
+        decoder still sees the rotation and nothing else.
       encoder_context: frames the encoder sees for one rotation: frame ``t`` and the
         ``encoder_context - 1`` frames before it, stacked on the channels (1: the paper's
         one-frame encoder). One frame cannot tell apart the poses a face's symmetry maps
@@ -109,11 +112,21 @@ class ModelSpec:
     ray_decoder_width: int = 64
     ray_decoder_depth: int = 3
     ray_decoder_octaves: int = 0
+    decoder_input_octaves: int = 0
     encoder_context: int = 1
     initial_state_frames: int = 2
     initial_state_fit_steps: int = 0
 
     def __post_init__(self):
+        if not (isinstance(self.decoder_input_octaves, int) and self.decoder_input_octaves >= 0):
+            raise ValueError(
+                f"decoder_input_octaves must be a non-negative integer, got {self.decoder_input_octaves!r}"
+            )
+        if self.decoder_input_octaves and self.decoder_kind != "mirror":
+            raise ValueError(
+                f"decoder_input_octaves={self.decoder_input_octaves} is a field of the 'mirror' decoder, got "
+                f"decoder_kind={self.decoder_kind!r} (the ray decoder has ray_decoder_octaves)"
+            )
         if not (isinstance(self.initial_state_fit_steps, int) and self.initial_state_fit_steps >= 0):
             raise ValueError(
                 f"initial_state_fit_steps must be a non-negative integer, got {self.initial_state_fit_steps!r}"
@@ -196,6 +209,7 @@ def networks(spec: ModelSpec) -> tuple[Encoder, Decoder]:
     decoder = Decoder(
         image_size=spec.image_size, kind=spec.decoder_kind, conv_impl=spec.conv_impl, chunk_size=spec.conv_chunk_size,
         ray_width=spec.ray_decoder_width, ray_depth=spec.ray_decoder_depth, ray_octaves=spec.ray_decoder_octaves,
+        input_octaves=spec.decoder_input_octaves,
     )  # fmt: skip
     return encoder, decoder
 

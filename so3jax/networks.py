@@ -301,6 +301,10 @@ class Decoder(nn.Module):
       ray_width: hidden units of each layer of the ray decoder.
       ray_depth: hidden layers of the ray decoder.
       ray_octaves: Fourier features of the ray decoder's inputs (`fourier_features`; 0: none).
+      input_octaves: Fourier features of the mirror decoder's six inputs (`fourier_features`;
+        0: none, the paper's). A small MLP of a 6-number input is a smooth function of it
+        (the spectral bias of Tancik et al. 2020), and a face's edge moves across a pixel
+        for a small turn; the octaves let the first layer see such turns.
     """
 
     image_size: int = 28
@@ -310,6 +314,7 @@ class Decoder(nn.Module):
     ray_width: int = 64
     ray_depth: int = 3
     ray_octaves: int = 0
+    input_octaves: int = 0
 
     @nn.compact
     def __call__(self, latents: Latents, *, train: bool, pool_masks=None) -> Images:
@@ -327,6 +332,8 @@ class Decoder(nn.Module):
         """
         if pool_masks is not None and self.kind != "mirror":
             raise ValueError(f"max-unpooling with pool masks needs the 'mirror' decoder, got kind {self.kind!r}")
+        if self.input_octaves and self.kind != "mirror":
+            raise ValueError(f"input_octaves is a field of the 'mirror' decoder, got kind {self.kind!r}")
 
         if self.kind == "ray":
             fields = dict(
@@ -334,7 +341,7 @@ class Decoder(nn.Module):
             )
             return nn.sigmoid(_per_example(_RayBlock, latents, self.chunk_size, "rays", **fields))
 
-        x = nn.elu(nn.Dense(84)(latents))
+        x = nn.elu(nn.Dense(84)(fourier_features(latents, self.input_octaves)))
         x = nn.elu(_batch_norm(train)(nn.Dense(120)(x)))
         if self.kind == "mirror":
             side = encoder_feature_size(self.image_size)

@@ -450,9 +450,10 @@ PAPER_LATENT_WEIGHTS = {"latent_rotation": 1.0, "latent_momentum": 1.0, "energy"
 def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
     """A table row's name: the dynamics, the ablation, the departures from the paper, the leak.
 
-    The departures named: a decoder other than the mirror, latent-term weights other than
-    the paper's, a context encoder, an initial state from more than two frames, that state
-    fitted to the conditioning frames' pixels, a decoder refit, and a window-length curriculum.
+    The departures named: a decoder other than the mirror, Fourier features of the
+    decoder's input, latent-term weights other than the paper's, a context encoder, an
+    initial state from more than two frames, that state fitted to the conditioning frames'
+    pixels, a decoder refit, and a window-length curriculum.
 
     Args:
       spec: the run's model spec.
@@ -470,6 +471,8 @@ def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
     variants = []
     if spec.decoder_kind != "mirror":
         variants.append(f"{spec.decoder_kind} decoder")
+    if spec.decoder_input_octaves:
+        variants.append(f"decoder input octaves {spec.decoder_input_octaves}")
     if spec.dynamics == "lie_poisson":
         weights = {name: float(config.loss_weights[name]) for name in PAPER_LATENT_WEIGHTS}
         if weights != PAPER_LATENT_WEIGHTS:

@@ -117,6 +117,14 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     for path in _NON_NEGATIVE:
         if not get(path) >= 0:
             raise ValueError(f"config.{path} must be non-negative, got {get(path)!r}")
+    octaves = config.model.get("decoder_input_octaves", 0)
+    if not (isinstance(octaves, int) and octaves >= 0):
+        raise ValueError(f"config.model.decoder_input_octaves must be a non-negative integer, got {octaves!r}")
+    if octaves and config.model.decoder_kind != "mirror":
+        raise ValueError(
+            f"config.model.decoder_input_octaves ({octaves}) needs config.model.decoder_kind='mirror' (the ray "
+            f"decoder has ray_decoder_octaves), got {config.model.decoder_kind!r}"
+        )
     substeps = config.model.get("rk4_substeps", 1)
     if not (isinstance(substeps, int) and substeps >= 1):
         raise ValueError(f"config.model.rk4_substeps must be a positive integer, got {substeps!r}")
@@ -256,6 +264,7 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         ray_decoder_width=int(config.model.ray_decoder_width),
         ray_decoder_depth=int(config.model.ray_decoder_depth),
         ray_decoder_octaves=int(config.model.ray_decoder_octaves),
+        decoder_input_octaves=int(config.model.get("decoder_input_octaves", 0)),
         encoder_context=int(config.model.get("encoder_context", 1)),
         initial_state_frames=int(config.model.get("initial_state_frames", 2)),
         initial_state_fit_steps=int(config.model.get("initial_state_fit_steps", 0)),

@@ -88,6 +88,37 @@ def test_fourier_features_are_the_octaves_of_each_input():
     np.testing.assert_array_equal(networks.fourier_features(x, 0), x)
 
 
+def test_the_mirror_decoder_with_input_octaves_is_the_papers_decoder_of_the_fourier_features():
+    # The same weights decode (u, v) with input_octaves=3 exactly as the paper's decoder
+    # decodes fourier_features((u, v), 3): the octaves change the first layer's input only.
+    latents = jnp.asarray(np.random.default_rng(3).normal(size=(5, 6)), jnp.float32)
+    octaves = networks.Decoder(image_size=28, input_octaves=3)
+    variables = octaves.init(jax.random.key(1), latents, train=False)
+    assert variables["params"]["Dense_0"]["kernel"].shape == (6 + 6 * 2 * 3, 84)
+    features = networks.fourier_features(latents, 3)
+    np.testing.assert_allclose(
+        octaves.apply(variables, latents, train=False),
+        networks.Decoder(image_size=28).apply(variables, features, train=False),
+        atol=1e-6,
+    )
+    papers = networks.Decoder(image_size=28).init(jax.random.key(1), latents, train=False)
+    assert papers["params"]["Dense_0"]["kernel"].shape == (6, 84)
+    with pytest.raises(ValueError, match="input_octaves is a field of the 'mirror' decoder"):
+        networks.Decoder(kind="ray", image_size=28, input_octaves=2).init(jax.random.key(1), latents, train=False)
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"decoder_input_octaves": -1}, "must be a non-negative integer"),
+        ({"decoder_input_octaves": 2, "decoder_kind": "ray"}, "is a field of the 'mirror' decoder"),
+    ],
+)
+def test_model_spec_refuses_decoder_input_octaves_it_cannot_use(fields, message):
+    with pytest.raises(ValueError, match=message):
+        model.ModelSpec(**fields)
+
+
 def test_initial_state_of_true_rotations_recovers_true_momentum(x64):
     # The whole latent path without networks: true R_t and the true J give the true pi.
     inverse_inertia = jnp.array([[2.4, 0.1, 0.0], [0.1, 0.71, 0.05], [0.0, 0.05, 0.6]])

@@ -116,6 +116,7 @@ def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_pat
         ("model.encoder_context", 9, r"\(9\) needs 10 frames before the first scored one"),
         ("model.initial_state_frames", 1, "must be an integer of at least 2"),
         ("model.initial_state_fit_steps", -1, "must be a non-negative integer"),
+        ("model.decoder_input_octaves", -1, "must be a non-negative integer"),
     ],
 )
 def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_path, field, value, message):
@@ -123,6 +124,13 @@ def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_pa
     section, name = field.split(".")
     config[section][name] = value
     with pytest.raises(ValueError, match=f"config\\.{field} {message}"):
+        train.train_and_evaluate(config, tmp_path)
+    assert not (tmp_path / "checkpoints").exists()
+
+
+def test_decoder_input_octaves_on_the_ray_decoder_are_named_before_work_starts(tiny_dataset, tmp_path):
+    config = make_config(tiny_dataset, model__decoder_kind="ray", model__decoder_input_octaves=4)
+    with pytest.raises(ValueError, match=r"config\.model\.decoder_input_octaves \(4\) needs .*'mirror'"):
         train.train_and_evaluate(config, tmp_path)
     assert not (tmp_path / "checkpoints").exists()
 

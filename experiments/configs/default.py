@@ -65,6 +65,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.model.ray_decoder_width = 64  # the ray decoder's hidden units a layer
     config.model.ray_decoder_depth = 3  # and its hidden layers
     config.model.ray_decoder_octaves = 0  # Fourier features of its inputs (0: none)
+    # Fourier features of the mirror decoder's six inputs (0: none, the paper's decoder;
+    # so3jax/networks.py, BUILD_NOTES.md "Fourier features of the decoder's input").
+    config.model.decoder_input_octaves = 0
     config.model.time_unit = "seconds"  # the paper's dt = 1e-3; "frames" measures time in frames
     config.model.solver = "rk4"
     config.model.rk4_substeps = 1  # RK4 steps a frame (so3jax.dynamics.rollout)
