@@ -35,6 +35,9 @@ _OCTAVES = flags.DEFINE_integer("ray_octaves", 0, "ray decoder: Fourier octaves"
 _INPUT_OCTAVES = flags.DEFINE_integer(
     "input_octaves", 0, "mirror decoder: Fourier octaves of its six inputs (config.model.decoder_input_octaves)"
 )
+_HIDDEN = flags.DEFINE_list(
+    "decoder_hidden", ["84", "120"], "mirror decoder: its two hidden layers (config.model.decoder_hidden)"
+)
 _LR = flags.DEFINE_float("learning_rate", 1e-3, "Adam learning rate")
 _SCHEDULE = flags.DEFINE_enum(
     "schedule", "constant", ["constant", "cosine"], "Adam step: constant, or a cosine decay to 1 %"
@@ -56,7 +59,7 @@ def main(argv):
     spec = model.ModelSpec(
         image_size=size, decoder_kind=_KIND.value, conv_impl="matmul_vjp", conv_chunk_size=80,
         ray_decoder_width=_WIDTH.value, ray_decoder_depth=_DEPTH.value, ray_decoder_octaves=_OCTAVES.value,
-        decoder_input_octaves=_INPUT_OCTAVES.value,
+        decoder_input_octaves=_INPUT_OCTAVES.value, decoder_hidden=tuple(int(n) for n in _HIDDEN.value),
     )  # fmt: skip
     _, decoder = model.networks(spec)
     train_images = dataset.images[splits["train"]].reshape(-1, size, size, 3)

@@ -84,6 +84,8 @@ class ModelSpec:
       decoder_input_octaves: Fourier-feature octaves of the mirror decoder's six inputs
         (`so3jax.networks.Decoder`'s ``input_octaves``; 0: none, the paper's decoder). The
         decoder still sees the rotation and nothing else.
+      decoder_hidden: the mirror decoder's two hidden layers before its spatial map
+        (`so3jax.networks.Decoder`'s ``hidden``; the paper's 84 and 120).
       encoder_context: frames the encoder sees for one rotation: frame ``t`` and the
         ``encoder_context - 1`` frames before it, stacked on the channels (1: the paper's
         one-frame encoder). One frame cannot tell apart the poses a face's symmetry maps
@@ -113,6 +115,7 @@ class ModelSpec:
     ray_decoder_depth: int = 3
     ray_decoder_octaves: int = 0
     decoder_input_octaves: int = 0
+    decoder_hidden: tuple[int, int] = (84, 120)
     encoder_context: int = 1
     initial_state_frames: int = 2
     initial_state_fit_steps: int = 0
@@ -126,6 +129,14 @@ class ModelSpec:
             raise ValueError(
                 f"decoder_input_octaves={self.decoder_input_octaves} is a field of the 'mirror' decoder, got "
                 f"decoder_kind={self.decoder_kind!r} (the ray decoder has ray_decoder_octaves)"
+            )
+        hidden = self.decoder_hidden
+        if not (len(hidden) == 2 and all(isinstance(n, int) and n > 0 for n in hidden)):
+            raise ValueError(f"decoder_hidden must be two positive integers, got {hidden!r}")
+        if tuple(hidden) != (84, 120) and self.decoder_kind != "mirror":
+            raise ValueError(
+                f"decoder_hidden={tuple(hidden)} is a field of the 'mirror' decoder, got decoder_kind="
+                f"{self.decoder_kind!r} (the ray decoder has ray_decoder_width and ray_decoder_depth)"
             )
         if not (isinstance(self.initial_state_fit_steps, int) and self.initial_state_fit_steps >= 0):
             raise ValueError(
@@ -209,7 +220,7 @@ def networks(spec: ModelSpec) -> tuple[Encoder, Decoder]:
     decoder = Decoder(
         image_size=spec.image_size, kind=spec.decoder_kind, conv_impl=spec.conv_impl, chunk_size=spec.conv_chunk_size,
         ray_width=spec.ray_decoder_width, ray_depth=spec.ray_decoder_depth, ray_octaves=spec.ray_decoder_octaves,
-        input_octaves=spec.decoder_input_octaves,
+        input_octaves=spec.decoder_input_octaves, hidden=tuple(spec.decoder_hidden),
     )  # fmt: skip
     return encoder, decoder
 

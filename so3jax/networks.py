@@ -305,6 +305,8 @@ class Decoder(nn.Module):
         0: none, the paper's). A small MLP of a 6-number input is a smooth function of it
         (the spectral bias of Tancik et al. 2020), and a face's edge moves across a pixel
         for a small turn; the octaves let the first layer see such turns.
+      hidden: the mirror decoder's two hidden layers before its spatial map (the paper's
+        84 and 120).
     """
 
     image_size: int = 28
@@ -315,6 +317,7 @@ class Decoder(nn.Module):
     ray_depth: int = 3
     ray_octaves: int = 0
     input_octaves: int = 0
+    hidden: tuple[int, int] = (84, 120)
 
     @nn.compact
     def __call__(self, latents: Latents, *, train: bool, pool_masks=None) -> Images:
@@ -332,8 +335,8 @@ class Decoder(nn.Module):
         """
         if pool_masks is not None and self.kind != "mirror":
             raise ValueError(f"max-unpooling with pool masks needs the 'mirror' decoder, got kind {self.kind!r}")
-        if self.input_octaves and self.kind != "mirror":
-            raise ValueError(f"input_octaves is a field of the 'mirror' decoder, got kind {self.kind!r}")
+        if (self.input_octaves or tuple(self.hidden) != (84, 120)) and self.kind != "mirror":
+            raise ValueError(f"input_octaves and hidden are fields of the 'mirror' decoder, got kind {self.kind!r}")
 
         if self.kind == "ray":
             fields = dict(
@@ -341,8 +344,8 @@ class Decoder(nn.Module):
             )
             return nn.sigmoid(_per_example(_RayBlock, latents, self.chunk_size, "rays", **fields))
 
-        x = nn.elu(nn.Dense(84)(fourier_features(latents, self.input_octaves)))
-        x = nn.elu(_batch_norm(train)(nn.Dense(120)(x)))
+        x = nn.elu(nn.Dense(self.hidden[0])(fourier_features(latents, self.input_octaves)))
+        x = nn.elu(_batch_norm(train)(nn.Dense(self.hidden[1])(x)))
         if self.kind == "mirror":
             side = encoder_feature_size(self.image_size)
             x = nn.Dense(32 * side * side)(x).reshape(-1, side, side, 32)

@@ -125,6 +125,14 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             f"config.model.decoder_input_octaves ({octaves}) needs config.model.decoder_kind='mirror' (the ray "
             f"decoder has ray_decoder_octaves), got {config.model.decoder_kind!r}"
         )
+    hidden = tuple(config.model.get("decoder_hidden", (84, 120)))
+    if not (len(hidden) == 2 and all(isinstance(n, int) and n > 0 for n in hidden)):
+        raise ValueError(f"config.model.decoder_hidden must be two positive integers, got {hidden!r}")
+    if hidden != (84, 120) and config.model.decoder_kind != "mirror":
+        raise ValueError(
+            f"config.model.decoder_hidden {hidden} needs config.model.decoder_kind='mirror' (the ray decoder has "
+            f"ray_decoder_width and ray_decoder_depth), got {config.model.decoder_kind!r}"
+        )
     substeps = config.model.get("rk4_substeps", 1)
     if not (isinstance(substeps, int) and substeps >= 1):
         raise ValueError(f"config.model.rk4_substeps must be a positive integer, got {substeps!r}")
@@ -265,6 +273,7 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         ray_decoder_depth=int(config.model.ray_decoder_depth),
         ray_decoder_octaves=int(config.model.ray_decoder_octaves),
         decoder_input_octaves=int(config.model.get("decoder_input_octaves", 0)),
+        decoder_hidden=tuple(int(n) for n in config.model.get("decoder_hidden", (84, 120))),
         encoder_context=int(config.model.get("encoder_context", 1)),
         initial_state_frames=int(config.model.get("initial_state_frames", 2)),
         initial_state_fit_steps=int(config.model.get("initial_state_fit_steps", 0)),

@@ -475,8 +475,10 @@ def test_a_run_s_label_names_each_departure_from_the_paper():
     assert label == "Ours (Lie-Poisson) (5-frame encoder, 5-frame initial state)"
     label = report.method_label(model.ModelSpec(encoder_context=5), default.get_config(), refit_steps=3000)
     assert label == "Ours (Lie-Poisson) (5-frame encoder, decoder refit 3000 steps)"
-    label = report.method_label(model.ModelSpec(decoder_input_octaves=4), default.get_config())
-    assert label == "Ours (Lie-Poisson) (decoder input octaves 4)"
+    label = report.method_label(
+        model.ModelSpec(decoder_input_octaves=4, decoder_hidden=(256, 512)), default.get_config()
+    )
+    assert label == "Ours (Lie-Poisson) (decoder input octaves 4, decoder hidden 256/512)"
     label = report.method_label(
         model.ModelSpec(encoder_context=5, initial_state_frames=5, initial_state_fit_steps=5), default.get_config()
     )

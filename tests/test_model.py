@@ -103,8 +103,23 @@ def test_the_mirror_decoder_with_input_octaves_is_the_papers_decoder_of_the_four
     )
     papers = networks.Decoder(image_size=28).init(jax.random.key(1), latents, train=False)
     assert papers["params"]["Dense_0"]["kernel"].shape == (6, 84)
-    with pytest.raises(ValueError, match="input_octaves is a field of the 'mirror' decoder"):
+    with pytest.raises(ValueError, match="input_octaves and hidden are fields of the 'mirror' decoder"):
         networks.Decoder(kind="ray", image_size=28, input_octaves=2).init(jax.random.key(1), latents, train=False)
+
+
+def test_the_mirror_decoder_s_hidden_widths_set_its_dense_layers():
+    latents = jnp.zeros((2, 6))
+    variables = networks.Decoder(image_size=28, hidden=(32, 48)).init(jax.random.key(1), latents, train=False)
+    shapes = [variables["params"][f"Dense_{i}"]["kernel"].shape for i in range(3)]
+    assert shapes == [(6, 32), (32, 48), (48, 32 * 4 * 4)]
+    assert networks.Decoder(image_size=28, hidden=(32, 48)).apply(variables, latents, train=False).shape == (
+        2,
+        28,
+        28,
+        3,
+    )
+    with pytest.raises(ValueError, match="input_octaves and hidden are fields of the 'mirror' decoder"):
+        networks.Decoder(kind="ray", image_size=28, hidden=(32, 48)).init(jax.random.key(1), latents, train=False)
 
 
 @pytest.mark.parametrize(
@@ -112,9 +127,12 @@ def test_the_mirror_decoder_with_input_octaves_is_the_papers_decoder_of_the_four
     [
         ({"decoder_input_octaves": -1}, "must be a non-negative integer"),
         ({"decoder_input_octaves": 2, "decoder_kind": "ray"}, "is a field of the 'mirror' decoder"),
+        ({"decoder_hidden": (84, 0)}, "must be two positive integers"),
+        ({"decoder_hidden": (84,)}, "must be two positive integers"),
+        ({"decoder_hidden": (256, 512), "decoder_kind": "ray"}, "is a field of the 'mirror' decoder"),
     ],
 )
-def test_model_spec_refuses_decoder_input_octaves_it_cannot_use(fields, message):
+def test_model_spec_refuses_decoder_fields_it_cannot_use(fields, message):
     with pytest.raises(ValueError, match=message):
         model.ModelSpec(**fields)
 

@@ -117,6 +117,7 @@ def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_pat
         ("model.initial_state_frames", 1, "must be an integer of at least 2"),
         ("model.initial_state_fit_steps", -1, "must be a non-negative integer"),
         ("model.decoder_input_octaves", -1, "must be a non-negative integer"),
+        ("model.decoder_hidden", (0, 120), "must be two positive integers"),
     ],
 )
 def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_path, field, value, message):

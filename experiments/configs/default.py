@@ -68,6 +68,8 @@ def get_config() -> ml_collections.ConfigDict:
     # Fourier features of the mirror decoder's six inputs (0: none, the paper's decoder;
     # so3jax/networks.py, BUILD_NOTES.md "Fourier features of the decoder's input").
     config.model.decoder_input_octaves = 0
+    # The mirror decoder's two hidden layers before its spatial map (the paper's 84, 120).
+    config.model.decoder_hidden = (84, 120)
     config.model.time_unit = "seconds"  # the paper's dt = 1e-3; "frames" measures time in frames
     config.model.solver = "rk4"
     config.model.rk4_substeps = 1  # RK4 steps a frame (so3jax.dynamics.rollout)
