@@ -77,6 +77,14 @@ def main(argv):
         f"  pose residual {pose['residual_rad']:.3f} rad (median {pose['residual_median_rad']:.3f}), "
         f"{100 * pose['fraction_within_0.2_rad']:.1f} % of test frames within 0.2 rad"
     )
+    rollout_angle = pose.get("rollout_angle_rad")
+    if rollout_angle:
+        steps = rollout_angle["per_step_mean"]
+        picked = ", ".join(f"{step} {steps[step - 1]:.3f}" for step in (1, 10, len(steps)) if step <= len(steps))
+        print(
+            f"  rollout's angle to the aligned truth {rollout_angle['mean']:.3f} rad over the scored steps "
+            f"(median trajectory {rollout_angle['median_trajectory']:.3f}); at step {picked}"
+        )
     at_truth = pose.get("decoder_at_aligned_truth")
     if at_truth:
         print(

@@ -62,6 +62,13 @@ class FrameAlignment(NamedTuple):
     angles_rad: np.ndarray | None = None
 
 
+def angles_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The geodesic angle (rad) of ``a^T b`` for rotations ``(..., 3, 3)`` (scipy's magnitude)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    relative = np.swapaxes(a, -1, -2) @ b
+    return ScipyRotation.from_matrix(relative.reshape(-1, 3, 3)).magnitude().reshape(relative.shape[:-2])
+
+
 def align_latent_frame(encoded: np.ndarray, true: np.ndarray, *, iterations: int = 50) -> FrameAlignment:
     """Two-sided orthogonal Procrustes between encoded and true rotations.
 
@@ -87,8 +94,7 @@ def align_latent_frame(encoded: np.ndarray, true: np.ndarray, *, iterations: int
         world = nearest_rotation(np.einsum("nij,jk,nlk->il", flat_encoded, body, flat_true))
         body = nearest_rotation(np.einsum("nji,jk,nkl->il", flat_true, world.T, flat_encoded).T)
     world = nearest_rotation(np.einsum("nij,jk,nlk->il", flat_encoded, body, flat_true))
-    aligned = world @ flat_true @ body.T
-    residual = ScipyRotation.from_matrix(np.swapaxes(aligned, -1, -2) @ flat_encoded).magnitude()
+    residual = angles_between(world @ flat_true @ body.T, flat_encoded)
     return FrameAlignment(
         world=world, body=body, residual_rad=float(np.mean(residual)), angles_rad=residual.reshape(encoded.shape[:2])
     )

@@ -240,6 +240,17 @@ def latent_report(spec, variables, dataset, test_index, result: evaluate.SplitEv
         "speed_ratio": float(encoded_speed / true_speed),
         "turn_rate": alignment.turn_rate(encoded, true_rotations),
     }
+    if result.predicted_rotations is not None:
+        # The rollout's angle to the aligned truth at each scored step: the pose error its
+        # pixels' error grows from, with the decoder's share taken out.
+        scored_truth = all_true_rotations[:, first:]
+        aligned = frame_alignment.world @ scored_truth @ frame_alignment.body.T
+        angles = alignment.angles_between(aligned, result.predicted_rotations)
+        report["alignment"]["rollout_angle_rad"] = {
+            "mean": float(angles.mean()),
+            "median_trajectory": float(np.median(angles.mean(axis=1))),
+            "per_step_mean": angles.mean(axis=0).tolist(),
+        }
     view_axis = alignment.view_axis(dataset.metadata)
     if view_axis is not None:
         report["alignment"]["by_face_on_view"] = alignment.residual_by_view(

@@ -435,10 +435,13 @@ def test_latent_report_of_a_perfect_latent_in_another_frame_and_scale_matches_th
     world, body = ScipyRotation.random(2, random_state=2).as_matrix()
     learned = 3.0 * body @ np.linalg.inv(inverse_inertia) @ body.T
     variables = {"params": {"inertia": inertia.params_from_spd(jnp.asarray(learned))}}
+    turn_angles = 0.01 * np.arange(1, 7)
+    turns = ScipyRotation.from_rotvec(turn_angles[:, None] * np.array([0.6, 0.0, 0.8])).as_matrix()
     result = evaluate.SplitEvaluation(
         per_step_mse={},
         encoded_rotations=(world @ rotations @ body.T)[:, context - 1 :],  # a context encoder's frames c ..
-        predicted_rotations=None,
+        # The scored frames' truth in the latent's frames, turned by 0.01, 0.02, .. rad about a fixed axis.
+        predicted_rotations=world @ rotations[:, 9:] @ body.T @ turns,
         predicted_momenta=3.0 * dt * momenta[:, 7:] @ body.T,  # J_l Omega per frame = 3 dt B pi
     )
     latent, curves = report.latent_report(
@@ -450,6 +453,8 @@ def test_latent_report_of_a_perfect_latent_in_another_frame_and_scale_matches_th
     assert latent["speed_ratio"] == pytest.approx(1.0, abs=1e-9)
     assert latent["turn_rate"]["rate_ratio"] == pytest.approx(1.0, abs=1e-9)
     assert latent["momentum"]["predicted_relative_rms_error"] < 1e-6
+    np.testing.assert_allclose(latent["alignment"]["rollout_angle_rad"]["per_step_mean"], turn_angles, atol=1e-9)
+    assert latent["alignment"]["rollout_angle_rad"]["mean"] == pytest.approx(0.035, abs=1e-9)
     # Two-frame rates are midpoint estimates: O(dt^2) from the mean of the end points.
     assert latent["momentum"]["encoded_relative_rms_error"] < 2e-3
     assert latent["momentum"]["encoded_energy_relative_std"] < 2e-3
