@@ -50,7 +50,7 @@ from so3jax.losses import (
     latent_vector_loss,
     reconstruction_loss,
 )
-from so3jax.networks import Decoder, DecoderKind, Encoder
+from so3jax.networks import PAPER_DECODER_HIDDEN, Decoder, DecoderKind, Encoder
 
 Variables = dict[str, Any]
 Windows = Float[Array, "batch tau height width 3"]
@@ -115,7 +115,7 @@ class ModelSpec:
     ray_decoder_depth: int = 3
     ray_decoder_octaves: int = 0
     decoder_input_octaves: int = 0
-    decoder_hidden: tuple[int, int] = (84, 120)
+    decoder_hidden: tuple[int, int] = PAPER_DECODER_HIDDEN
     encoder_context: int = 1
     initial_state_frames: int = 2
     initial_state_fit_steps: int = 0
@@ -133,7 +133,7 @@ class ModelSpec:
         hidden = self.decoder_hidden
         if not (len(hidden) == 2 and all(isinstance(n, int) and n > 0 for n in hidden)):
             raise ValueError(f"decoder_hidden must be two positive integers, got {hidden!r}")
-        if tuple(hidden) != (84, 120) and self.decoder_kind != "mirror":
+        if tuple(hidden) != PAPER_DECODER_HIDDEN and self.decoder_kind != "mirror":
             raise ValueError(
                 f"decoder_hidden={tuple(hidden)} is a field of the 'mirror' decoder, got decoder_kind="
                 f"{self.decoder_kind!r} (the ray decoder has ray_decoder_width and ray_decoder_depth)"

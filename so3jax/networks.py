@@ -43,6 +43,8 @@ Latents = Float[Array, "batch 6"]
 
 DecoderKind = Literal["mirror", "ray"]
 DECODER_KINDS = get_args(DecoderKind)
+# The paper's decoder table: its two hidden layers before the spatial map.
+PAPER_DECODER_HIDDEN = (84, 120)
 
 
 def image_size_problem(image_size: int, decoder_kind: str) -> str | None:
@@ -317,7 +319,7 @@ class Decoder(nn.Module):
     ray_depth: int = 3
     ray_octaves: int = 0
     input_octaves: int = 0
-    hidden: tuple[int, int] = (84, 120)
+    hidden: tuple[int, int] = PAPER_DECODER_HIDDEN
 
     @nn.compact
     def __call__(self, latents: Latents, *, train: bool, pool_masks=None) -> Images:
@@ -335,7 +337,7 @@ class Decoder(nn.Module):
         """
         if pool_masks is not None and self.kind != "mirror":
             raise ValueError(f"max-unpooling with pool masks needs the 'mirror' decoder, got kind {self.kind!r}")
-        if (self.input_octaves or tuple(self.hidden) != (84, 120)) and self.kind != "mirror":
+        if (self.input_octaves or tuple(self.hidden) != PAPER_DECODER_HIDDEN) and self.kind != "mirror":
             raise ValueError(f"input_octaves and hidden are fields of the 'mirror' decoder, got kind {self.kind!r}")
 
         if self.kind == "ray":

@@ -34,6 +34,7 @@ from so3jax import (
     evaluate,
     figures,
     model,
+    networks,
     splats,
     train,
     train_step,
@@ -462,9 +463,9 @@ def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
     """A table row's name: the dynamics, the ablation, the departures from the paper, the leak.
 
     The departures named: a decoder other than the mirror, Fourier features of the
-    decoder's input, its hidden widths, latent-term weights other than the paper's, a context encoder, an
-    initial state from more than two frames, that state fitted to the conditioning frames'
-    pixels, a decoder refit, and a window-length curriculum.
+    decoder's input, its hidden widths, latent-term weights other than the paper's, a
+    context encoder, an initial state from more than two frames, that state fitted to the
+    conditioning frames' pixels, a decoder refit, and a window-length curriculum.
 
     Args:
       spec: the run's model spec.
@@ -484,7 +485,7 @@ def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
         variants.append(f"{spec.decoder_kind} decoder")
     if spec.decoder_input_octaves:
         variants.append(f"decoder input octaves {spec.decoder_input_octaves}")
-    if tuple(spec.decoder_hidden) != (84, 120):
+    if tuple(spec.decoder_hidden) != networks.PAPER_DECODER_HIDDEN:
         variants.append("decoder hidden " + "/".join(str(n) for n in spec.decoder_hidden))
     if spec.dynamics == "lie_poisson":
         weights = {name: float(config.loss_weights[name]) for name in PAPER_LATENT_WEIGHTS}

@@ -125,10 +125,10 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             f"config.model.decoder_input_octaves ({octaves}) needs config.model.decoder_kind='mirror' (the ray "
             f"decoder has ray_decoder_octaves), got {config.model.decoder_kind!r}"
         )
-    hidden = tuple(config.model.get("decoder_hidden", (84, 120)))
+    hidden = tuple(config.model.get("decoder_hidden", networks.PAPER_DECODER_HIDDEN))
     if not (len(hidden) == 2 and all(isinstance(n, int) and n > 0 for n in hidden)):
         raise ValueError(f"config.model.decoder_hidden must be two positive integers, got {hidden!r}")
-    if hidden != (84, 120) and config.model.decoder_kind != "mirror":
+    if hidden != networks.PAPER_DECODER_HIDDEN and config.model.decoder_kind != "mirror":
         raise ValueError(
             f"config.model.decoder_hidden {hidden} needs config.model.decoder_kind='mirror' (the ray decoder has "
             f"ray_decoder_width and ray_decoder_depth), got {config.model.decoder_kind!r}"
@@ -273,7 +273,7 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         ray_decoder_depth=int(config.model.ray_decoder_depth),
         ray_decoder_octaves=int(config.model.ray_decoder_octaves),
         decoder_input_octaves=int(config.model.get("decoder_input_octaves", 0)),
-        decoder_hidden=tuple(int(n) for n in config.model.get("decoder_hidden", (84, 120))),
+        decoder_hidden=tuple(int(n) for n in config.model.get("decoder_hidden", networks.PAPER_DECODER_HIDDEN)),
         encoder_context=int(config.model.get("encoder_context", 1)),
         initial_state_frames=int(config.model.get("initial_state_frames", 2)),
         initial_state_fit_steps=int(config.model.get("initial_state_fit_steps", 0)),
