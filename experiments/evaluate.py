@@ -80,7 +80,7 @@ def main(argv):
     rollout_angle = pose.get("rollout_angle_rad")
     if rollout_angle:
         steps = rollout_angle["per_step_mean"]
-        picked = ", ".join(f"{step} {steps[step - 1]:.3f}" for step in (1, 10, len(steps)) if step <= len(steps))
+        picked = ", ".join(f"{step} {steps[step - 1]:.3f}" for step in sorted({1, min(10, len(steps)), len(steps)}))
         print(
             f"  rollout's angle to the aligned truth {rollout_angle['mean']:.3f} rad over the scored steps "
             f"(median trajectory {rollout_angle['median_trajectory']:.3f}); at step {picked}"
