@@ -33,6 +33,7 @@ ground-truth frame of the same step (BUILD_NOTES.md, "The paper's errata").
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -121,62 +122,79 @@ class ModelSpec:
     initial_state_fit_steps: int = 0
 
     def __post_init__(self):
-        if not (isinstance(self.decoder_input_octaves, int) and self.decoder_input_octaves >= 0):
-            raise ValueError(
-                f"decoder_input_octaves must be a non-negative integer, got {self.decoder_input_octaves!r}"
-            )
-        if self.decoder_input_octaves and self.decoder_kind != "mirror":
-            raise ValueError(
-                f"decoder_input_octaves={self.decoder_input_octaves} is a field of the 'mirror' decoder, got "
-                f"decoder_kind={self.decoder_kind!r} (the ray decoder has ray_decoder_octaves)"
-            )
-        hidden = self.decoder_hidden
-        if not (len(hidden) == 2 and all(isinstance(n, int) and n > 0 for n in hidden)):
-            raise ValueError(f"decoder_hidden must be two positive integers, got {hidden!r}")
-        if tuple(hidden) != PAPER_DECODER_HIDDEN and self.decoder_kind != "mirror":
-            raise ValueError(
-                f"decoder_hidden={tuple(hidden)} is a field of the 'mirror' decoder, got decoder_kind="
-                f"{self.decoder_kind!r} (the ray decoder has ray_decoder_width and ray_decoder_depth)"
-            )
-        if not (isinstance(self.initial_state_fit_steps, int) and self.initial_state_fit_steps >= 0):
-            raise ValueError(
-                f"initial_state_fit_steps must be a non-negative integer, got {self.initial_state_fit_steps!r}"
-            )
-        if self.initial_state_fit_steps and self.dynamics != "lie_poisson":
-            raise ValueError(
-                f"initial_state_fit_steps={self.initial_state_fit_steps} needs dynamics='lie_poisson' (the baselines "
-                f"have no rigid-body state), got {self.dynamics!r}"
-            )
-        if self.initial_state_fit_steps and self.unpool_with_ground_truth_indices:
-            raise ValueError(
-                "initial_state_fit_steps needs a decoder that draws a frame from a rotation alone; the leaky decoder "
-                "(unpool_with_ground_truth_indices) does not"
-            )
-        if not (isinstance(self.initial_state_frames, int) and self.initial_state_frames >= 2):
-            raise ValueError(
-                f"initial_state_frames must be an integer of at least 2, got {self.initial_state_frames!r}"
-            )
-        if self.initial_state_frames != 2 and self.dynamics != "lie_poisson":
-            raise ValueError(
-                f"initial_state_frames={self.initial_state_frames} needs dynamics='lie_poisson' (the baselines "
-                f"have no rigid-body state), got {self.dynamics!r}"
-            )
-        if not (isinstance(self.encoder_context, int) and self.encoder_context >= 1):
-            raise ValueError(f"encoder_context must be a positive integer, got {self.encoder_context!r}")
-        if self.unpool_with_ground_truth_indices and self.encoder_context != 1:
-            raise ValueError("unpool_with_ground_truth_indices needs encoder_context=1 (it unpools one frame's pools)")
-        if self.dynamics not in DYNAMICS_PARAMS:
-            raise ValueError(f"dynamics must be one of {sorted(DYNAMICS_PARAMS)}, got {self.dynamics!r}")
-        if self.unpool_with_ground_truth_indices and self.decoder_kind != "mirror":
-            raise ValueError(
-                "unpool_with_ground_truth_indices needs decoder_kind='mirror' (it unpools the encoder's pools), "
-                f"got {self.decoder_kind!r}"
-            )
+        check_spec_fields(lambda field: getattr(self, field))
 
     @property
     def context_frames(self) -> int:
         """Leading frames of a sequence that only give context: ``encoder_context - 1``."""
         return self.encoder_context - 1
+
+
+def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = str) -> None:
+    """The rules `ModelSpec`'s fields obey, alone and together: one place for both callers.
+
+    `ModelSpec` checks itself with them; `so3jax.train.validate_config` checks a config's
+    ``model`` section before any work starts, with each field named as the config spells it.
+
+    Args:
+      value: the value of a `ModelSpec` field, by its name.
+      name: how a message names a field (``"config.model." + field`` for a config).
+
+    Raises:
+      ValueError: naming the first bad field, its value and what it should be.
+    """
+    kind, dyn, leak = value("decoder_kind"), value("dynamics"), value("unpool_with_ground_truth_indices")
+    octaves, hidden = value("decoder_input_octaves"), value("decoder_hidden")
+    fit_steps, state_frames, context = (
+        value("initial_state_fit_steps"), value("initial_state_frames"), value("encoder_context")
+    )  # fmt: skip
+    if dyn not in DYNAMICS_PARAMS:
+        raise ValueError(f"{name('dynamics')} must be one of {sorted(DYNAMICS_PARAMS)}, got {dyn!r}")
+    if not (isinstance(octaves, int) and octaves >= 0):
+        raise ValueError(f"{name('decoder_input_octaves')} must be a non-negative integer, got {octaves!r}")
+    if octaves and kind != "mirror":
+        raise ValueError(
+            f"{name('decoder_input_octaves')}={octaves} is a field of the 'mirror' decoder, got "
+            f"{name('decoder_kind')}={kind!r} (the ray decoder has {name('ray_decoder_octaves')})"
+        )
+    if not (len(hidden) == 2 and all(isinstance(n, int) and n > 0 for n in hidden)):
+        raise ValueError(f"{name('decoder_hidden')} must be two positive integers, got {hidden!r}")
+    if tuple(hidden) != PAPER_DECODER_HIDDEN and kind != "mirror":
+        raise ValueError(
+            f"{name('decoder_hidden')}={tuple(hidden)} is a field of the 'mirror' decoder, got "
+            f"{name('decoder_kind')}={kind!r} (the ray decoder has {name('ray_decoder_width')} and {name('ray_decoder_depth')})"
+        )
+    if not (isinstance(fit_steps, int) and fit_steps >= 0):
+        raise ValueError(f"{name('initial_state_fit_steps')} must be a non-negative integer, got {fit_steps!r}")
+    if fit_steps and dyn != "lie_poisson":
+        raise ValueError(
+            f"{name('initial_state_fit_steps')}={fit_steps} needs {name('dynamics')}='lie_poisson' (the baselines "
+            f"have no rigid-body state), got {dyn!r}"
+        )
+    if fit_steps and leak:
+        raise ValueError(
+            f"{name('initial_state_fit_steps')} needs a decoder that draws a frame from a rotation alone; the leaky "
+            f"decoder ({name('unpool_with_ground_truth_indices')}) does not"
+        )
+    if not (isinstance(state_frames, int) and state_frames >= 2):
+        raise ValueError(f"{name('initial_state_frames')} must be an integer of at least 2, got {state_frames!r}")
+    if state_frames != 2 and dyn != "lie_poisson":
+        raise ValueError(
+            f"{name('initial_state_frames')}={state_frames} needs {name('dynamics')}='lie_poisson' (the baselines "
+            f"have no rigid-body state), got {dyn!r}"
+        )
+    if not (isinstance(context, int) and context >= 1):
+        raise ValueError(f"{name('encoder_context')} must be a positive integer (frames), got {context!r}")
+    if leak and context != 1:
+        raise ValueError(
+            f"{name('unpool_with_ground_truth_indices')} needs {name('encoder_context')}=1 (it unpools one "
+            f"frame's pools), got {context}"
+        )
+    if leak and kind != "mirror":
+        raise ValueError(
+            f"{name('unpool_with_ground_truth_indices')} needs {name('decoder_kind')}='mirror' (it unpools the "
+            f"encoder's pools), got {kind!r}"
+        )
 
 
 class WindowPrediction(NamedTuple):

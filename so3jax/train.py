@@ -117,48 +117,14 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     for path in _NON_NEGATIVE:
         if not get(path) >= 0:
             raise ValueError(f"config.{path} must be non-negative, got {get(path)!r}")
-    octaves = config.model.get("decoder_input_octaves", 0)
-    if not (isinstance(octaves, int) and octaves >= 0):
-        raise ValueError(f"config.model.decoder_input_octaves must be a non-negative integer, got {octaves!r}")
-    if octaves and config.model.decoder_kind != "mirror":
-        raise ValueError(
-            f"config.model.decoder_input_octaves ({octaves}) needs config.model.decoder_kind='mirror' (the ray "
-            f"decoder has ray_decoder_octaves), got {config.model.decoder_kind!r}"
-        )
-    hidden = tuple(config.model.get("decoder_hidden", networks.PAPER_DECODER_HIDDEN))
-    if not (len(hidden) == 2 and all(isinstance(n, int) and n > 0 for n in hidden)):
-        raise ValueError(f"config.model.decoder_hidden must be two positive integers, got {hidden!r}")
-    if hidden != networks.PAPER_DECODER_HIDDEN and config.model.decoder_kind != "mirror":
-        raise ValueError(
-            f"config.model.decoder_hidden {hidden} needs config.model.decoder_kind='mirror' (the ray decoder has "
-            f"ray_decoder_width and ray_decoder_depth), got {config.model.decoder_kind!r}"
-        )
+    defaults = {field.name: field.default for field in dataclasses.fields(ModelSpec)}
+    model.check_spec_fields(lambda field: config.model.get(field, defaults[field]), name=lambda f: f"config.model.{f}")
     substeps = config.model.get("rk4_substeps", 1)
     if not (isinstance(substeps, int) and substeps >= 1):
         raise ValueError(f"config.model.rk4_substeps must be a positive integer, got {substeps!r}")
     if substeps != 1 and config.model.solver != "rk4":
         raise ValueError(f"config.model.rk4_substeps applies to config.model.solver='rk4', got {config.model.solver!r}")
     state_frames = config.model.get("initial_state_frames", 2)
-    if not (isinstance(state_frames, int) and state_frames >= 2):
-        raise ValueError(f"config.model.initial_state_frames must be an integer of at least 2, got {state_frames!r}")
-    if state_frames != 2 and config.model.dynamics != "lie_poisson":
-        raise ValueError(
-            f"config.model.initial_state_frames={state_frames} needs config.model.dynamics='lie_poisson' "
-            f"(the baselines have no rigid-body state), got {config.model.dynamics!r}"
-        )
-    fit_steps = config.model.get("initial_state_fit_steps", 0)
-    if not (isinstance(fit_steps, int) and fit_steps >= 0):
-        raise ValueError(f"config.model.initial_state_fit_steps must be a non-negative integer, got {fit_steps!r}")
-    if fit_steps and config.model.dynamics != "lie_poisson":
-        raise ValueError(
-            f"config.model.initial_state_fit_steps={fit_steps} needs config.model.dynamics='lie_poisson' "
-            f"(the baselines have no rigid-body state), got {config.model.dynamics!r}"
-        )
-    if fit_steps and config.model.unpool_with_ground_truth_indices:
-        raise ValueError(
-            "config.model.initial_state_fit_steps needs a decoder that draws a frame from a rotation alone; "
-            "config.model.unpool_with_ground_truth_indices (the leak) does not"
-        )
     if config.training.seq_len < state_frames + 1:
         raise ValueError(
             f"config.training.seq_len must be at least {state_frames + 1} ({state_frames} frames condition, 1 is "
@@ -192,13 +158,6 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             "the sum of the other two, e.g. (1.0, 1.0, 1.0)"
         )
     context = config.model.get("encoder_context", 1)
-    if not (isinstance(context, int) and context >= 1):
-        raise ValueError(f"config.model.encoder_context must be a positive integer (frames), got {context!r}")
-    if context != 1 and config.model.unpool_with_ground_truth_indices:
-        raise ValueError(
-            "config.model.unpool_with_ground_truth_indices needs config.model.encoder_context=1, got "
-            f"{context} (the leak unpools one frame's pools)"
-        )
     # The method's conditioning frames and the encoder's context before each (so3jax.evaluate).
     method_frames = evaluate.method_frames(config.model.dynamics, state_frames)
     if config.get("eval") is not None and method_frames + context - 1 > config.eval.first_scored_frame:
@@ -208,11 +167,6 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             f"the first scored one with config.model.dynamics={config.model.dynamics!r}, but "
             f"config.eval.first_scored_frame is {config.eval.first_scored_frame}; use an encoder_context of at most "
             f"{config.eval.first_scored_frame - method_frames + 1}"
-        )
-    if config.model.unpool_with_ground_truth_indices and config.model.decoder_kind != "mirror":
-        raise ValueError(
-            "config.model.unpool_with_ground_truth_indices needs config.model.decoder_kind='mirror', "
-            f"got {config.model.decoder_kind!r}"
         )
     if config.get("pose_init") is not None and config.pose_init.enabled:
         for field in ("search_trajectories", "grid_size", "num_neighbours", "num_splats", "search_rounds",

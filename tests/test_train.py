@@ -5,8 +5,10 @@ One tiny dataset is generated per test run with the datagen command line (the
 config (experiments/configs/test.py) on it.
 """
 
+import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -131,9 +133,36 @@ def test_invalid_config_values_are_named_before_work_starts(tiny_dataset, tmp_pa
 
 def test_decoder_input_octaves_on_the_ray_decoder_are_named_before_work_starts(tiny_dataset, tmp_path):
     config = make_config(tiny_dataset, model__decoder_kind="ray", model__decoder_input_octaves=4)
-    with pytest.raises(ValueError, match=r"config\.model\.decoder_input_octaves \(4\) needs .*'mirror'"):
+    with pytest.raises(
+        ValueError,
+        match=r"config\.model\.decoder_input_octaves=4 is a field of the 'mirror' decoder, got config\.model\.decoder_kind='ray'",
+    ):
         train.train_and_evaluate(config, tmp_path)
     assert not (tmp_path / "checkpoints").exists()
+
+
+@pytest.mark.parametrize(
+    "fields",
+    [
+        {"decoder_kind": "ray", "decoder_hidden": (256, 512)},
+        {"dynamics": "lstm", "initial_state_frames": 3},
+        {"dynamics": "neural_ode", "initial_state_fit_steps": 2},
+        {"unpool_with_ground_truth_indices": True, "initial_state_fit_steps": 2},
+        {"unpool_with_ground_truth_indices": True, "encoder_context": 2},
+        {"unpool_with_ground_truth_indices": True, "decoder_kind": "ray"},
+    ],
+)
+def test_a_config_breaks_the_model_specs_rules_with_the_same_message_in_its_own_names(tiny_dataset, fields):
+    # One set of rules for both: the config's message is the spec's with every field it
+    # names spelled as the config spells it.
+    with pytest.raises(ValueError) as from_spec:
+        ModelSpec(**fields)
+    config = make_config(tiny_dataset, **{f"model__{name}": value for name, value in fields.items()})
+    with pytest.raises(ValueError) as from_config:
+        train.validate_config(config)
+    spec_fields = "|".join(field.name for field in dataclasses.fields(ModelSpec))
+    expected = re.sub(rf"\b({spec_fields})\b", r"config.model.\1", str(from_spec.value))
+    assert str(from_config.value) == expected
 
 
 SHARDED_SCRIPT = textwrap.dedent(
