@@ -157,7 +157,9 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
             f"{name('decoder_input_octaves')}={octaves} is a field of the 'mirror' decoder, got "
             f"{name('decoder_kind')}={kind!r} (the ray decoder has {name('ray_decoder_octaves')})"
         )
-    if not (len(hidden) == 2 and all(isinstance(n, int) and n > 0 for n in hidden)):
+    if not (
+        isinstance(hidden, (tuple, list)) and len(hidden) == 2 and all(isinstance(n, int) and n > 0 for n in hidden)
+    ):
         raise ValueError(f"{name('decoder_hidden')} must be two positive integers, got {hidden!r}")
     if tuple(hidden) != PAPER_DECODER_HIDDEN and kind != "mirror":
         raise ValueError(

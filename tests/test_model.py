@@ -129,6 +129,7 @@ def test_the_mirror_decoder_s_hidden_widths_set_its_dense_layers():
         ({"decoder_input_octaves": 2, "decoder_kind": "ray"}, "is a field of the 'mirror' decoder"),
         ({"decoder_hidden": (84, 0)}, "must be two positive integers"),
         ({"decoder_hidden": (84,)}, "must be two positive integers"),
+        ({"decoder_hidden": 256}, "must be two positive integers"),
         ({"decoder_hidden": (256, 512), "decoder_kind": "ray"}, "is a field of the 'mirror' decoder"),
     ],
 )
