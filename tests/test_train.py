@@ -9,6 +9,7 @@ import dataclasses
 import json
 import os
 import re
+import socket
 import subprocess
 import sys
 import textwrap
@@ -21,6 +22,7 @@ import pytest
 
 from experiments.configs import test as test_config
 from so3jax import data, metrics_log, model, train, train_step, windows
+from so3jax.checkpoints import RunCheckpoints
 from so3jax.model import ModelSpec
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -199,12 +201,53 @@ def run_sharded(dataset_dir, workdir, device_count):
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 
-def test_four_device_data_parallel_step_equals_single_device(tiny_dataset, tmp_path):
+def run_two_processes(dataset_dir, workdir, devices_each):
+    """`experiments.run` as two hosts would run it: two processes on localhost joined by
+    `jax.distributed` (Gloo collectives on the CPU), ``devices_each`` devices a process."""
+    with socket.socket() as probe:  # a free port for the coordinator
+        probe.bind(("localhost", 0))
+        port = probe.getsockname()[1]
+    environment = dict(
+        os.environ,
+        XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices_each}".strip(),
+        JAX_PLATFORMS="cpu",
+    )
+    command = [
+        sys.executable, "-m", "experiments.run", "--config=experiments/configs/test.py", f"--workdir={workdir}",
+        f"--config.dataset.path={dataset_dir}", "--config.training.num_steps=2", "--config.training.log_every=1",
+        "--config.distributed.enabled=True", f"--config.distributed.coordinator_address=localhost:{port}",
+        "--config.distributed.num_processes=2",
+    ]  # fmt: skip
+    processes = [
+        subprocess.Popen(
+            [*command, f"--config.distributed.process_id={index}"],
+            cwd=REPO,
+            env=environment,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )  # fmt: skip
+        for index in range(2)
+    ]
+    try:
+        outputs = [process.communicate(timeout=600)[0] for process in processes]
+    finally:
+        for process in processes:  # one that failed leaves the other waiting for it
+            process.kill()
+    for index, (process, output) in enumerate(zip(processes, outputs, strict=True)):
+        assert process.returncode == 0, f"process {index} failed:\n{output[-3000:]}"
+    return outputs
+
+
+def test_four_devices_over_two_processes_train_as_one_device(tiny_dataset, tmp_path):
     single = run_sharded(tiny_dataset, tmp_path / "one", 1)
-    sharded = run_sharded(tiny_dataset, tmp_path / "four", 4)
-    assert single["devices"] == 1 and sharded["devices"] == 4
+    outputs = run_two_processes(tiny_dataset, tmp_path / "four", devices_each=2)
+    assert single["devices"] == 1
+    assert "process 0 of 2" in outputs[0] and "process 1 of 2" in outputs[1]
+    assert outputs[0].count("CpuDevice") == 4  # the global mesh: two devices a process
+    records = [r for r in metrics_log.read_metrics(tmp_path / "four" / "metrics.jsonl") if r["split"] == "train"]
     first_one, second_one = single["records"]
-    first_four, second_four = sharded["records"]
+    first_four, second_four = records  # written once, by process 0
     for term in train_step.LOSS_TERMS + ("total", "grad_norm"):
         # Step 1 sees identical parameters: only the order of float32 sums differs (the
         # energy term, ~1e11 for an untrained encoder at dt = 1e-3 s, and the gradient it
@@ -213,6 +256,12 @@ def test_four_device_data_parallel_step_equals_single_device(tiny_dataset, tmp_p
         # Step 2 follows one Adam update, which divides tiny gradients by their own tiny
         # RMS; rounding noise in those moves some weights by up to a learning rate.
         np.testing.assert_allclose(second_four[term], second_one[term], rtol=2e-3, err_msg=term)
+    # The processes wrote one complete checkpoint together (Orbax's multi-process save).
+    checkpoints = RunCheckpoints(tmp_path / "four")
+    try:
+        assert checkpoints.steps() == [2]
+    finally:
+        checkpoints.close()
 
 
 def test_batch_size_must_divide_over_devices(tiny_dataset, tmp_path, monkeypatch):
