@@ -241,7 +241,9 @@ def run_two_processes(dataset_dir, workdir, devices_each):
 
 def test_four_devices_over_two_processes_train_as_one_device(tiny_dataset, tmp_path):
     single = run_sharded(tiny_dataset, tmp_path / "one", 1)
-    outputs = run_two_processes(tiny_dataset, tmp_path / "four", devices_each=2)
+    # Their dataset is not on disk yet: process 0 generates it while process 1 waits.
+    outputs = run_two_processes(tmp_path / "data", tmp_path / "four", devices_each=2)
+    np.testing.assert_array_equal(np.load(tmp_path / "data" / "images.npy"), np.load(tiny_dataset / "images.npy"))
     assert single["devices"] == 1
     assert "process 0 of 2" in outputs[0] and "process 1 of 2" in outputs[1]
     assert outputs[0].count("CpuDevice") == 4  # the global mesh: two devices a process
