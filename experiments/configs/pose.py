@@ -67,6 +67,12 @@ def get_config(preset: str = "uniform_prism"):
     # 30-step MSE 9.10, 8.97 and 8.40; longer did not fit the 60-minute budget's margin;
     # BUILD_NOTES.md, "The state fitted to the pixels").
     config.decoder_refit.steps = 12000
+    # The decoder's two hidden layers widened from the paper's 84 and 120 to 256 and 512 (the
+    # decoder still sees the rotation alone). Chosen on validation (uniform prism, one command
+    # from a clean workdir each: floor 3.74 against 4.42, 30-step MSE 7.64 against 8.43, the
+    # pose and J unchanged to every digit; BUILD_NOTES.md, "A sharper decoder, and what the
+    # pixel fit asks of it").
+    config.model.decoder_hidden = (256, 512)
     config.optimizer.learning_rate_networks = 3e-4
     config.optimizer.learning_rate_dynamics = 3e-4
     config.optimizer.lr_warmup_steps = 100

@@ -14,6 +14,7 @@ README.md, "Two commands".
 """
 
 from experiments.configs import pose
+from so3jax import networks
 
 QUICKSTART_STEPS = 300
 QUICKSTART_AMORTISE_STEPS = 2500
@@ -27,13 +28,14 @@ def get_config():
     # validation trajectories and worse on the 40 test ones (BUILD_NOTES.md, "Quickstart").
     config.model.encoder_context = 1
     config.pose_init.amortise_steps = QUICKSTART_AMORTISE_STEPS
-    # pose.py's encoder-alone phase, relabel round, five-frame initial state and decoder
-    # refit were not measured at this budget: the quickstart stays at the settings its
+    # pose.py's encoder-alone phase, relabel round, five-frame initial state, decoder refit
+    # and wider decoder were not measured at this budget: the quickstart stays at the settings its
     # README figures were measured with.
     config.pose_init.amortise_encoder_steps = 0
     config.pose_init.relabel_rounds = 0
     config.model.initial_state_frames = 2
     config.decoder_refit.steps = 0
+    config.model.decoder_hidden = networks.PAPER_DECODER_HIDDEN  # pose.py's wider decoder: likewise
     # The rollout's state fitted to the two conditioning frames' pixels at evaluation, as in
     # pose.py (so3jax/state_fit.py). Chosen on validation: evaluated on one quickstart
     # checkpoint, the 30-step MSE 44.38 -> 23.02 (README.md, "Two commands").
