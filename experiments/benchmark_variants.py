@@ -7,7 +7,7 @@
 A benchmark, not a test. Each ``--variant`` is ``LABEL[;KEY=VALUE...]`` with keys
 ``xla_flags`` (the whole ``XLA_FLAGS`` of that variant; without it, `experiments.xla_cpu`'s
 training flags), ``conv_impl``, ``pool_impl``, ``chunk`` (``config.model`` fields; without
-them, the training defaults), ``decoder`` (``config.model.decoder_kind``), ``env`` (``NAME=VALUE`` pairs separated by
+them, the training defaults), ``decoder`` (``config.model.decoder_kind``), ``decoder_hidden`` (two widths, ``256,512``), ``env`` (``NAME=VALUE`` pairs separated by
 spaces, set in that child's environment, e.g. ``env=GLIBC_TUNABLES=glibc.malloc.hugetlb=1``)
 and ``tree`` (a
 checkout of another so3jax version, e.g. a ``git worktree`` of the commit before a change,
@@ -36,7 +36,7 @@ _ROUNDS = flags.DEFINE_integer("rounds", 4, "interleaved rounds")
 _STEPS = flags.DEFINE_integer("steps", 2, "timed steps a variant and round")
 _WORKER = flags.DEFINE_string("worker", "", "internal: run as the child of this JSON variant")
 
-_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder", "env", "tree")
+_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder", "decoder_hidden", "env", "tree")
 
 
 def parse_variant(text: str) -> dict:
@@ -48,10 +48,22 @@ def parse_variant(text: str) -> dict:
         if not sep or key.strip() not in _KEYS:
             raise app.UsageError(f"--variant {text!r}: {field!r} is not KEY=VALUE with KEY one of {_KEYS}")
         variant[key.strip()] = value.strip()
+    if "decoder_hidden" in variant:
+        variant["decoder_hidden"] = _decoder_hidden(text, variant["decoder_hidden"])
     for pair in variant.get("env", "").split():
         if not pair.partition("=")[0] or "=" not in pair:
             raise app.UsageError(f"--variant {text!r}: env pair {pair!r} is not NAME=VALUE")
     return variant
+
+
+def _decoder_hidden(text: str, value: str) -> list[int]:
+    try:
+        widths = [int(part) for part in value.split(",")]
+    except ValueError:
+        widths = []
+    if len(widths) != 2 or min(widths) < 1:
+        raise app.UsageError(f"--variant {text!r}: decoder_hidden={value!r} is not two positive widths, e.g. 256,512")
+    return widths
 
 
 def parse_shape(text: str) -> tuple[int, int]:
@@ -76,10 +88,12 @@ def worker(variant: dict, batch: int, frames: int) -> None:
     import numpy as np
 
     from experiments.train_step_timing import CompiledTrainStep, training_spec
+    from so3jax import networks
 
     spec = training_spec(
         decoder_kind=variant.get("decoder", "mirror"), conv_impl=variant.get("conv_impl", "auto"),
         pool_impl=variant.get("pool_impl", "auto"), conv_chunk_size=int(variant.get("chunk", -1)),
+        decoder_hidden=tuple(variant.get("decoder_hidden", networks.PAPER_DECODER_HIDDEN)),
     )  # fmt: skip
     windows = np.random.default_rng(0).uniform(size=(batch, frames, 28, 28, 3)).astype(np.float32)
     step = CompiledTrainStep(spec, jax.numpy.asarray(windows))

@@ -21,7 +21,7 @@ import ml_collections
 import numpy as np
 
 from experiments.configs import default
-from so3jax import data, model, pose_init, train, train_step
+from so3jax import data, model, networks, pose_init, train, train_step
 
 # Encoder (in, out, output side) and mirror decoder convolutions at 28 x 28.
 _ENCODER_CONVS = ((3, 16, 26), (16, 16, 24), (16, 32, 10), (32, 32, 8))
@@ -37,13 +37,19 @@ def stand_in_dataset(image_size: int = 28, dt: float = 1e-3) -> data.RigidBodyDa
 
 
 def training_spec(
-    *, decoder_kind: str = "mirror", conv_impl: str = "auto", pool_impl: str = "auto", conv_chunk_size: int = -1
+    *,
+    decoder_kind: str = "mirror",
+    conv_impl: str = "auto",
+    pool_impl: str = "auto",
+    conv_chunk_size: int = -1,
+    decoder_hidden: tuple[int, int] = networks.PAPER_DECODER_HIDDEN,
 ) -> model.ModelSpec:
     """The model spec `experiments.run` builds from the default config on 28 x 28 frames at dt = 1e-3.
 
     Args:
-      decoder_kind, conv_impl, pool_impl, conv_chunk_size: the config fields of the same
-        names under ``config.model`` (``"auto"`` and -1 resolve for the backend, as in training).
+      decoder_kind, conv_impl, pool_impl, conv_chunk_size, decoder_hidden: the config fields
+        of the same names under ``config.model`` (``"auto"`` and -1 resolve for the backend,
+        as in training).
 
     Returns:
       The `so3jax.model.ModelSpec`.
@@ -52,6 +58,7 @@ def training_spec(
     config.model.decoder_kind = decoder_kind
     config.model.conv_impl, config.model.pool_impl = conv_impl, pool_impl
     config.model.conv_chunk_size = conv_chunk_size
+    config.model.decoder_hidden = tuple(decoder_hidden)
     return train.model_spec_from_config(config, stand_in_dataset())
 
 

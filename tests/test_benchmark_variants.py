@@ -10,10 +10,27 @@ def test_parse_variant_reads_fields_and_environment_pairs():
     variant = benchmark_variants.parse_variant("plain; chunk=0; env=GLIBC_TUNABLES= SO3JAX_NO_HUGE_PAGES=1")
     assert variant == {"label": "plain", "chunk": "0", "env": "GLIBC_TUNABLES= SO3JAX_NO_HUGE_PAGES=1"}
     assert benchmark_variants.parse_variant("")["label"] == "unnamed"
+    assert benchmark_variants.parse_variant("wide;decoder_hidden=256, 512")["decoder_hidden"] == [256, 512]
+
+
+def test_the_training_spec_takes_the_decoder_widths():
+    from experiments.train_step_timing import training_spec
+    from so3jax import networks
+
+    assert training_spec().decoder_hidden == networks.PAPER_DECODER_HIDDEN
+    assert training_spec(decoder_hidden=(256, 512)).decoder_hidden == (256, 512)
 
 
 @pytest.mark.parametrize(
-    ("text", "named"), [("a;threads=2", "'threads=2'"), ("a;chunk", "'chunk'"), ("a;env=NOVALUE", "'NOVALUE'")]
+    ("text", "named"),
+    [
+        ("a;threads=2", "'threads=2'"),
+        ("a;chunk", "'chunk'"),
+        ("a;env=NOVALUE", "'NOVALUE'"),
+        ("a;decoder_hidden=256", "decoder_hidden='256' is not two positive widths"),
+        ("a;decoder_hidden=256,x", "decoder_hidden='256,x'"),
+        ("a;decoder_hidden=0,512", "decoder_hidden='0,512'"),
+    ],
 )
 def test_parse_variant_names_the_bad_field(text, named):
     with pytest.raises(app.UsageError, match=named):
