@@ -130,6 +130,10 @@ class ModelSpec:
         return self.encoder_context - 1
 
 
+# Every `ModelSpec` field's default: the paper's model.
+SPEC_DEFAULTS = {field.name: field.default for field in dataclasses.fields(ModelSpec)}
+
+
 def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = str) -> None:
     """The rules `ModelSpec`'s fields obey, alone and together: one place for both callers.
 
@@ -152,41 +156,38 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
         raise ValueError(f"{name('dynamics')} must be one of {sorted(DYNAMICS_PARAMS)}, got {dyn!r}")
     if not (isinstance(octaves, int) and octaves >= 0):
         raise ValueError(f"{name('decoder_input_octaves')} must be a non-negative integer, got {octaves!r}")
-    if octaves and kind != "mirror":
-        raise ValueError(
-            f"{name('decoder_input_octaves')}={octaves} is a field of the 'mirror' decoder, got "
-            f"{name('decoder_kind')}={kind!r} (the ray decoder has {name('ray_decoder_octaves')})"
-        )
     if not (
         isinstance(hidden, (tuple, list)) and len(hidden) == 2 and all(isinstance(n, int) and n > 0 for n in hidden)
     ):
         raise ValueError(f"{name('decoder_hidden')} must be two positive integers, got {hidden!r}")
-    if tuple(hidden) != PAPER_DECODER_HIDDEN and kind != "mirror":
-        raise ValueError(
-            f"{name('decoder_hidden')}={tuple(hidden)} is a field of the 'mirror' decoder, got "
-            f"{name('decoder_kind')}={kind!r} (the ray decoder has {name('ray_decoder_width')} and {name('ray_decoder_depth')})"
-        )
     if not (isinstance(fit_steps, int) and fit_steps >= 0):
         raise ValueError(f"{name('initial_state_fit_steps')} must be a non-negative integer, got {fit_steps!r}")
-    if fit_steps and dyn != "lie_poisson":
-        raise ValueError(
-            f"{name('initial_state_fit_steps')}={fit_steps} needs {name('dynamics')}='lie_poisson' (the baselines "
-            f"have no rigid-body state), got {dyn!r}"
-        )
+    if not (isinstance(state_frames, int) and state_frames >= 2):
+        raise ValueError(f"{name('initial_state_frames')} must be an integer of at least 2, got {state_frames!r}")
+    if not (isinstance(context, int) and context >= 1):
+        raise ValueError(f"{name('encoder_context')} must be a positive integer (frames), got {context!r}")
+    # Fields that only the mirror decoder, or only the rigid-body state, uses: set away from
+    # their defaults, they need it.
+    for field, shown, ray_fields in (
+        ("decoder_input_octaves", octaves, ("ray_decoder_octaves",)),
+        ("decoder_hidden", tuple(hidden), ("ray_decoder_width", "ray_decoder_depth")),
+    ):
+        if shown != SPEC_DEFAULTS[field] and kind != "mirror":
+            raise ValueError(
+                f"{name(field)}={shown} is a field of the 'mirror' decoder, got {name('decoder_kind')}={kind!r} "
+                f"(the ray decoder has {' and '.join(map(name, ray_fields))})"
+            )
+    for field, shown in (("initial_state_fit_steps", fit_steps), ("initial_state_frames", state_frames)):
+        if shown != SPEC_DEFAULTS[field] and dyn != "lie_poisson":
+            raise ValueError(
+                f"{name(field)}={shown} needs {name('dynamics')}='lie_poisson' (the baselines have no rigid-body "
+                f"state), got {dyn!r}"
+            )
     if fit_steps and leak:
         raise ValueError(
             f"{name('initial_state_fit_steps')} needs a decoder that draws a frame from a rotation alone; the leaky "
             f"decoder ({name('unpool_with_ground_truth_indices')}) does not"
         )
-    if not (isinstance(state_frames, int) and state_frames >= 2):
-        raise ValueError(f"{name('initial_state_frames')} must be an integer of at least 2, got {state_frames!r}")
-    if state_frames != 2 and dyn != "lie_poisson":
-        raise ValueError(
-            f"{name('initial_state_frames')}={state_frames} needs {name('dynamics')}='lie_poisson' (the baselines "
-            f"have no rigid-body state), got {dyn!r}"
-        )
-    if not (isinstance(context, int) and context >= 1):
-        raise ValueError(f"{name('encoder_context')} must be a positive integer (frames), got {context!r}")
     if leak and context != 1:
         raise ValueError(
             f"{name('unpool_with_ground_truth_indices')} needs {name('encoder_context')}=1 (it unpools one "

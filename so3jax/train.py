@@ -117,8 +117,9 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     for path in _NON_NEGATIVE:
         if not get(path) >= 0:
             raise ValueError(f"config.{path} must be non-negative, got {get(path)!r}")
-    defaults = {field.name: field.default for field in dataclasses.fields(ModelSpec)}
-    model.check_spec_fields(lambda field: config.model.get(field, defaults[field]), name=lambda f: f"config.model.{f}")
+    model.check_spec_fields(
+        lambda field: config.model.get(field, model.SPEC_DEFAULTS[field]), name=lambda f: f"config.model.{f}"
+    )
     substeps = config.model.get("rk4_substeps", 1)
     if not (isinstance(substeps, int) and substeps >= 1):
         raise ValueError(f"config.model.rk4_substeps must be a positive integer, got {substeps!r}")
