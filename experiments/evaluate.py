@@ -1,7 +1,7 @@
 """Evaluates a trained run: ``python -m experiments.evaluate --workdir=DIR``.
 
     python -m experiments.evaluate --workdir=runs/cpu/uniform_prism/model [--checkpoint=best]
-        [--initial_state_fit_steps=N]
+        [--initial_state_fit_steps=N] [--[no]initial_state_symmetry_check]
 
 Scores the train and test splits with the paper's 30-step rollout protocol (the frames
 are in so3jax/evaluate.py's docstring), writes ``DIR/eval.json`` and ``DIR/figures/``
@@ -32,6 +32,13 @@ _FIT_STEPS = flags.DEFINE_integer(
     "rollout's state to the conditioning frames' pixels (so3jax/state_fit.py; 0: the encodings' state).",
 )
 
+_SYMMETRY_CHECK = flags.DEFINE_boolean(
+    "initial_state_symmetry_check",
+    None,
+    "Overrides the run's config.model.initial_state_symmetry_check: an encoding the rollout's state is taken "
+    "from, off by a symmetry of J, turned back to agree with the majority (so3jax/state_fit.py).",
+)
+
 
 def main(argv):
     del argv
@@ -43,6 +50,7 @@ def main(argv):
             checkpoint=_CHECKPOINT.value,
             defaults=default.get_config(),
             initial_state_fit_steps=_FIT_STEPS.value,
+            initial_state_symmetry_check=_SYMMETRY_CHECK.value,
             notify=print,
         )
     except command_line.USER_ERRORS as error:

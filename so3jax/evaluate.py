@@ -13,7 +13,9 @@ A method conditions on the frames just before them and on nothing else:
   their encodings (`so3jax.model.initial_state_from_encodings`) and rolled out
   ``horizon + k - 1`` frames; an encoder with a context of ``m`` frames
   (`so3jax.model.ModelSpec.encoder_context`) also reads the ``m - 1`` frames before
-  each (`conditioning_frames`). With ``ModelSpec.initial_state_fit_steps`` the state is
+  each (`conditioning_frames`). With ``ModelSpec.initial_state_symmetry_check`` those
+  encodings are first turned by symmetries of ``J`` to agree with their majority
+  (`so3jax.state_fit.agree_by_symmetries`). With ``ModelSpec.initial_state_fit_steps`` the state is
   rolled back to the first of those conditioning frames and fitted to the pixels of all
   of them through the decoder (`so3jax.state_fit`), then rolled out from there;
 - the LSTM on 9 frames, ``first - 9 .. first - 1``, then recursively on its own output;
@@ -140,8 +142,11 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
         inverse_inertia = jnp.linalg.inv(inertia_tensor)
         # The fit starts at the first conditioning frame; without it the state is at frame first - k.
         begin = first - conditioning_frames(spec) if spec.initial_state_fit_steps else first - k
+        window = encoded[frame_of(first - k) : frame_of(first)]
+        if spec.initial_state_symmetry_check:
+            window = state_fit.agree_by_symmetries(window, state_fit.inertia_symmetries(inertia_tensor)).rotations
         start = model.initial_state_from_encodings(
-            encoded[frame_of(first - k) : frame_of(first)], inertia_tensor, spec.frame_dt,
+            window, inertia_tensor, spec.frame_dt,
             solver=spec.solver, substeps=spec.rk4_substeps, frames_before=first - k - begin,
         )  # fmt: skip
         if spec.initial_state_fit_steps:

@@ -99,6 +99,10 @@ class ModelSpec:
         against the pixels of the conditioning frames, through this decoder
         (`so3jax.state_fit`; 0: the encodings' state, the paper's). Evaluation's rollouts
         use it (`so3jax.evaluate`); training's windows keep the encodings' state.
+      initial_state_symmetry_check: before that state is taken from the encodings, the
+        odd one off by a symmetry of ``J`` (a half-turn about a principal axis) is turned
+        back to agree with the majority (`so3jax.state_fit.agree_by_symmetries`;
+        evaluation only, off: the paper's).
     """
 
     image_size: int = 28
@@ -120,6 +124,7 @@ class ModelSpec:
     encoder_context: int = 1
     initial_state_frames: int = 2
     initial_state_fit_steps: int = 0
+    initial_state_symmetry_check: bool = False
 
     def __post_init__(self):
         check_spec_fields(lambda field: getattr(self, field))
@@ -152,6 +157,7 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
     fit_steps, state_frames, context = (
         value("initial_state_fit_steps"), value("initial_state_frames"), value("encoder_context")
     )  # fmt: skip
+    symmetry_check = value("initial_state_symmetry_check")
     if dyn not in DYNAMICS_PARAMS:
         raise ValueError(f"{name('dynamics')} must be one of {sorted(DYNAMICS_PARAMS)}, got {dyn!r}")
     if not (isinstance(octaves, int) and octaves >= 0):
@@ -164,6 +170,8 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
         raise ValueError(f"{name('initial_state_fit_steps')} must be a non-negative integer, got {fit_steps!r}")
     if not (isinstance(state_frames, int) and state_frames >= 2):
         raise ValueError(f"{name('initial_state_frames')} must be an integer of at least 2, got {state_frames!r}")
+    if not isinstance(symmetry_check, bool):
+        raise ValueError(f"{name('initial_state_symmetry_check')} must be True or False, got {symmetry_check!r}")
     if not (isinstance(context, int) and context >= 1):
         raise ValueError(f"{name('encoder_context')} must be a positive integer (frames), got {context!r}")
     # Fields that only the mirror decoder, or only the rigid-body state, uses: set away from
@@ -177,7 +185,11 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
                 f"{name(field)}={shown} is a field of the 'mirror' decoder, got {name('decoder_kind')}={kind!r} "
                 f"(the ray decoder has {' and '.join(map(name, ray_fields))})"
             )
-    for field, shown in (("initial_state_fit_steps", fit_steps), ("initial_state_frames", state_frames)):
+    for field, shown in (
+        ("initial_state_fit_steps", fit_steps),
+        ("initial_state_frames", state_frames),
+        ("initial_state_symmetry_check", symmetry_check),
+    ):
         if shown != SPEC_DEFAULTS[field] and dyn != "lie_poisson":
             raise ValueError(
                 f"{name(field)}={shown} needs {name('dynamics')}='lie_poisson' (the baselines have no rigid-body "

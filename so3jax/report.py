@@ -498,6 +498,8 @@ def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
     if spec.initial_state_fit_steps:
         steps = spec.initial_state_fit_steps
         variants.append(f"state fitted to the conditioning pixels ({steps} step{'s' if steps != 1 else ''})")
+    if spec.initial_state_symmetry_check:
+        variants.append("encodings turned by J's symmetries to agree")
     if refit_steps > 0:
         variants.append(f"decoder refit {refit_steps} steps")
     if config.recipe.get("seq_len_curriculum", ""):
@@ -517,6 +519,7 @@ def evaluate_workdir(
     show_progress: bool = True,
     chunk: int = 32,
     initial_state_fit_steps: int | None = None,
+    initial_state_symmetry_check: bool | None = None,
     notify=logging.warning,
 ) -> dict:
     """Evaluates a trained run and writes ``eval.json`` and ``figures/`` into its workdir.
@@ -530,6 +533,9 @@ def evaluate_workdir(
       initial_state_fit_steps: overrides the run's ``config.model.initial_state_fit_steps``
         (`so3jax.state_fit`: the rollout's state fitted to the conditioning pixels; it
         changes no trained variable, so one checkpoint evaluates with and without).
+      initial_state_symmetry_check: overrides the run's
+        ``config.model.initial_state_symmetry_check`` (`so3jax.state_fit.agree_by_symmetries`;
+        evaluation only, as the fit).
       notify: receives the lines about skipped checkpoints and a torn metrics line.
 
     Returns:
@@ -543,6 +549,9 @@ def evaluate_workdir(
     config = load_config(workdir, defaults)
     if initial_state_fit_steps is not None:
         config.model.initial_state_fit_steps = initial_state_fit_steps
+    if initial_state_symmetry_check is not None:
+        config.model.initial_state_symmetry_check = initial_state_symmetry_check
+    if initial_state_fit_steps is not None or initial_state_symmetry_check is not None:
         train.validate_config(config)
     dataset = data.load_dataset(config.dataset.path)
     # The data the run trained on, or refuse: a dataset regenerated since is another one.
@@ -600,6 +609,7 @@ def evaluate_workdir(
             "encoder_context": spec.encoder_context,
             "initial_state_frames": spec.initial_state_frames,
             "initial_state_fit_steps": spec.initial_state_fit_steps,
+            "initial_state_symmetry_check": spec.initial_state_symmetry_check,
             "dynamics_parameter_count": baselines.parameter_count(dynamics_params),
             "loss_weights": {name: float(value) for name, value in config.loss_weights.items()},
         },

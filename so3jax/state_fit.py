@@ -23,6 +23,17 @@ renderer), solves ``(A + lambda diag(A)) s = -J_r^T r`` with ``A = J_r^T J_r``, 
 the step only where ``C`` falls (``lambda / 3`` then, ``lambda * 10`` otherwise): ``C``
 never rises. A fixed number of iterations, no data-dependent control flow, so the fit
 jits and vmaps over trajectories.
+
+A local fit cannot leave a wrong basin, and the encoder's rare gross errors are of one
+kind: an encoding turned by half a turn about one of ``J``'s principal axes (on the
+uniform prism, 31 of 7,000 test frames more than 1 rad off, each within ~0.2 rad of such
+a turn). Those turns ``S`` are the symmetries of the inertia (``S J S^T = J``; for
+distinct moments exactly the identity and the three half-turns, `inertia_symmetries`),
+and Euler's equations carry them along: if ``(R_t, Pi_t)`` is a solution, so is
+``(R_t S, S^T Pi_t)``. So no dynamics term can tell them apart. But a trajectory's
+encodings can: before the state is taken from them, `agree_by_symmetries` turns the odd
+one back to agree with the majority of its neighbours (as phase unwrapping does for an
+angle known up to a period).
 """
 
 from collections.abc import Callable
@@ -38,6 +49,78 @@ Renderer = Callable[[Float[Array, "n 3 3"]], Float[Array, "n h w c"]]
 
 INITIAL_DAMPING = 1e-2  # Marquardt's lambda at the first iteration
 _ACCEPT, _REJECT = 1.0 / 3.0, 10.0
+
+
+# Sign patterns diag(s) of the inertia's symmetries in its principal frame: the identity,
+# then half-turns about the first, second and third principal axis (two signs flipped,
+# so each has determinant +1 whatever the handedness of the eigenvectors).
+_SYMMETRY_SIGNS = ((1.0, 1.0, 1.0), (1.0, -1.0, -1.0), (-1.0, 1.0, -1.0), (-1.0, -1.0, 1.0))
+
+
+def inertia_symmetries(inertia_tensor: Float[Array, "3 3"]) -> Float[Array, "4 3 3"]:
+    """The rotations ``S`` with ``S J S^T = J``: the identity and a half-turn about each principal axis.
+
+    For distinct moments these are all of them; for a degenerate ``J`` (the uniform cube's
+    isotropic one) they are four of infinitely many, about whichever eigenvectors
+    ``eigh`` returns.
+
+    Args:
+      inertia_tensor: a symmetric ``J``, body frame.
+
+    Returns:
+      ``(4, 3, 3)`` body-frame rotations, the identity first.
+    """
+    _, axes = jnp.linalg.eigh(inertia_tensor)
+    signs = jnp.asarray(_SYMMETRY_SIGNS, axes.dtype)
+    return jnp.einsum("ij,kj,lj->kil", axes, signs, axes)
+
+
+class SymmetryChoice(NamedTuple):
+    """What `agree_by_symmetries` returns.
+
+    Attributes:
+      rotations: ``(n, 3, 3)`` each rotation times its chosen symmetry.
+      turns: ``(n, 3, 3)`` those symmetries (``rotations = input @ turns``; the identity
+        for the rotations left as they were).
+    """
+
+    rotations: Float[Array, "n 3 3"]
+    turns: Float[Array, "n 3 3"]
+
+
+def agree_by_symmetries(rotations: Float[Array, "n 3 3"], symmetries: Float[Array, "k 3 3"]) -> SymmetryChoice:
+    """The rotations of a few frames of one trajectory turned, in the body frame, to agree with their majority.
+
+    Frames a few hundredths of a radian apart are far nearer each other than a half-turn.
+    So each rotation takes the symmetry that brings it nearest the middle one; the
+    symmetry most of them took is the majority's (the middle's own on a tie, then the
+    first), and every rotation is turned to agree with the majority: an encoding that
+    agrees already is kept as it is.
+
+    The pixels do not choose. A half-turn can draw the body's frame nearly as the truth
+    does (on the uniform prism, about its largest moment: a window's drawn error 47.3
+    against 47.5), or better where the decoder is poor: letting the pixels turn the whole
+    window made the 30-step error of ten of the 700 training trajectories worse, by up to
+    105 x1e-3. The encoder, right on 99.5 % of the frames, judges better by majority.
+
+    Args:
+      rotations: ``(n, 3, 3)`` encodings of consecutive frames.
+      symmetries: ``(k, 3, 3)`` a group of body-frame rotations, the identity first
+        (`inertia_symmetries`).
+
+    Returns:
+      The `SymmetryChoice`.
+    """
+    count, options = rotations.shape[0], symmetries.shape[0]
+    candidates = jnp.einsum("nij,kjl->nkil", rotations, symmetries)
+    # tr(A^T B) = 1 + 2 cos(angle between A and B): the largest is the nearest.
+    nearness = jnp.einsum("ij,nkij->nk", rotations[count // 2], candidates)
+    agreeing = jnp.argmax(nearness, axis=1)  # the middle's own is the identity
+    votes = jnp.sum(jax.nn.one_hot(agreeing, options, dtype=jnp.int32), axis=0)
+    # The majority is at R_mid S_g^T; the first maximum of the votes, the identity first.
+    majority = jnp.argmax(votes)
+    turns = symmetries[agreeing] @ symmetries[majority].T
+    return SymmetryChoice(rotations=rotations @ turns, turns=turns)
 
 
 class StateFit(NamedTuple):

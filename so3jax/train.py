@@ -232,6 +232,7 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         encoder_context=int(config.model.get("encoder_context", 1)),
         initial_state_frames=int(config.model.get("initial_state_frames", 2)),
         initial_state_fit_steps=int(config.model.get("initial_state_fit_steps", 0)),
+        initial_state_symmetry_check=bool(config.model.get("initial_state_symmetry_check", False)),
     )
 
 

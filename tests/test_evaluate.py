@@ -169,10 +169,13 @@ def evaluated_workdir(tmp_path_factory):
         f"--config.dataset.path={root / 'data'}",
     ]  # fmt: skip
     subprocess.run(run, cwd=REPO, check=True, capture_output=True)
-    # With the rollout's state fitted to the conditioning pixels: one step, the run's own
-    # config says none (the flag overrides it).
+    # With the rollout's state fitted to the conditioning pixels (one step) and its encodings
+    # checked against J's symmetries: the run's own config says neither (the flags override it).
     evaluation = subprocess.run(
-        [sys.executable, "-m", "experiments.evaluate", f"--workdir={workdir}", "--initial_state_fit_steps=1"],
+        [
+            sys.executable, "-m", "experiments.evaluate", f"--workdir={workdir}", "--initial_state_fit_steps=1",
+            "--initial_state_symmetry_check",
+        ],
         cwd=REPO, check=True, capture_output=True, text=True,
     )  # fmt: skip
     return workdir, evaluation.stdout
@@ -230,12 +233,15 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     assert set(result["latent_val"]) == set(result["latent"])
     assert result["latent_val"]["inertia"]["learned_normalised_moments"] == inertia["learned_normalised_moments"]
     assert (
-        "Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step)) at step 8 (latest); "
+        "Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step), encodings turned by J's symmetries "
+        "to agree) at step 8 (latest); "
         "6 dynamics parameters, 2 conditioning frames" in stdout
     )
     assert (
         result["method"]["initial_state_fit_steps"] == 1 and result["config"]["model"]["initial_state_fit_steps"] == 1
     )
+    assert result["method"]["initial_state_symmetry_check"] is True
+    assert result["config"]["model"]["initial_state_symmetry_check"] is True
 
 
 def test_a_bad_fit_override_is_named_before_the_evaluation_starts(evaluated_workdir):
@@ -279,7 +285,10 @@ def test_the_table_prints_the_run_with_reference_rows(evaluated_workdir):
     ).stdout  # fmt: skip
     result = json.loads((workdir / "eval.json").read_text())
     test_row = result["pixel_mse"]["test"]["prediction"]
-    assert "| Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step)) | " in table
+    assert (
+        "| Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step), encodings turned by J's symmetries "
+        "to agree) | " in table
+    )
     assert f"{test_row['mean']:.2f} ± {test_row['std']:.2f}" in table
     assert "repeat last conditioning frame (reference)" in table and "mean training image (reference)" in table
     assert "Ablation" in table and "Latent space" in table

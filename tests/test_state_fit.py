@@ -107,9 +107,12 @@ def test_bad_arguments_are_named():
         model.ModelSpec(unpool_with_ground_truth_indices=True, initial_state_fit_steps=3)
 
 
-def _evaluation_rollout(monkeypatch, encodings, fit_steps):
+def _evaluation_rollout(monkeypatch, encodings, fit_steps, symmetry_check=False):
     """`evaluate.rollout_trajectory` of frames, jitted, the encoder answering ``encodings``, the blob decoder."""
-    spec = model.ModelSpec(frame_dt=1.0, initial_state_frames=5, initial_state_fit_steps=fit_steps, rk4_substeps=4)
+    spec = model.ModelSpec(
+        frame_dt=1.0, initial_state_frames=5, initial_state_fit_steps=fit_steps, rk4_substeps=4,
+        initial_state_symmetry_check=symmetry_check,
+    )  # fmt: skip
     variables = model.init_variables(spec, key=jax.random.key(0))  # J = I at initialisation
     monkeypatch.setattr(model, "encode_sequence_for_decoding", lambda *args: (jnp.asarray(encodings), None, None))
     monkeypatch.setattr(model, "decode", lambda spec, variables, rotations, **kwargs: (render(rotations), None))
@@ -144,3 +147,76 @@ def test_the_evaluation_s_fitted_state_continues_the_true_path_from_noisy_encodi
     turned = path @ ScipyRotation.from_rotvec([0.03, -0.04, 0.0]).as_matrix()
     followed = fitted_rollout(frames.at[:9].set(render(jnp.asarray(turned[:9]))))
     assert _worst_error(followed.predicted_rotations, turned[9:]) < 1e-4
+
+
+def test_the_inertia_s_symmetries_are_the_identity_and_scipy_s_half_turns_about_its_principal_axes(x64):
+    rng = np.random.default_rng(3)
+    axes = ScipyRotation.random(random_state=4).as_matrix()
+    inertia_tensor = axes @ np.diag([0.2, 0.5, 0.6]) @ axes.T
+    symmetries = np.asarray(state_fit.inertia_symmetries(jnp.asarray(inertia_tensor)))
+    np.testing.assert_allclose(symmetries[0], np.eye(3), atol=1e-12)
+    expected = [ScipyRotation.from_rotvec(np.pi * axes[:, i]).as_matrix() for i in range(3)]
+    np.testing.assert_allclose(symmetries[1:], expected, atol=1e-12)
+    for symmetry in symmetries:
+        np.testing.assert_allclose(symmetry @ inertia_tensor @ symmetry.T, inertia_tensor, atol=1e-12)
+        np.testing.assert_allclose(np.linalg.det(symmetry), 1.0, atol=1e-12)
+    # Euler's equations carry them: (R_t S, S^T Pi_t) is the solution from (R_0 S, S^T Pi_0).
+    start, momentum = ScipyRotation.random(random_state=6).as_matrix(), rng.normal(size=3)
+    inverse = np.linalg.inv(inertia_tensor)
+    times = np.arange(6) * 0.4
+    quaternion = lambda rotation: ScipyRotation.from_matrix(rotation).as_quat(scalar_first=True)  # noqa: E731
+    rotations, momenta = reference_solution(quaternion(start), momentum, inverse, times)
+    turned_rotations, turned_momenta = reference_solution(
+        quaternion(start @ symmetries[2]), symmetries[2].T @ momentum, inverse, times
+    )
+    np.testing.assert_allclose(turned_rotations, rotations @ symmetries[2], atol=1e-8)
+    np.testing.assert_allclose(turned_momenta, momenta @ symmetries[2], atol=1e-8)
+
+
+def _window_and_symmetries(flips):
+    """Encodings of a smooth path off by 0.05 rad, each turned by ``symmetries[flips[t]]``."""
+    start, omega = ScipyRotation.random(random_state=8).as_matrix(), np.array([0.1, -0.06, 0.08])
+    truth = np.stack([start @ ScipyRotation.from_rotvec(j * omega).as_matrix() for j in range(len(flips))])
+    symmetries = np.asarray(state_fit.inertia_symmetries(jnp.asarray(np.diag([0.3, 0.45, 0.6]))))
+    noise = ScipyRotation.from_rotvec(0.05 * np.random.default_rng(1).normal(size=(len(flips), 3))).as_matrix()
+    return truth @ noise, symmetries
+
+
+def test_the_odd_encodings_are_turned_back_to_the_majority_and_an_agreeing_window_is_kept(x64):
+    flips = np.array([0, 3, 0, 1, 2, 0])  # the middle one (index 3) turned too
+    clean, symmetries = _window_and_symmetries(flips)
+    agreed = state_fit.agree_by_symmetries(jnp.asarray(clean @ symmetries[flips]), jnp.asarray(symmetries))
+    np.testing.assert_allclose(agreed.rotations, clean, atol=1e-12)
+    np.testing.assert_allclose(agreed.turns, symmetries[flips], atol=1e-12)  # each half-turn is its own inverse
+    kept = state_fit.agree_by_symmetries(jnp.asarray(clean), jnp.asarray(symmetries))
+    np.testing.assert_array_equal(kept.rotations, clean)
+    np.testing.assert_array_equal(kept.turns, np.broadcast_to(np.eye(3), (6, 3, 3)))
+    # Three of five turned alike are the majority: the other two are turned to them.
+    flips = np.array([3, 3, 3, 0, 0])
+    clean, symmetries = _window_and_symmetries(flips)
+    agreed = state_fit.agree_by_symmetries(jnp.asarray(clean @ symmetries[flips]), jnp.asarray(symmetries))
+    np.testing.assert_allclose(agreed.rotations, clean @ symmetries[3], atol=1e-12)
+
+
+def test_the_evaluation_turns_back_encodings_off_by_a_half_turn_before_its_fit(monkeypatch, x64):
+    # Two of the five encodings the state is taken from are off by a half-turn about a
+    # principal axis of J (J = I at initialisation: eigh's axes are the body axes), as the
+    # encoder's rare gross errors are. The local fit cannot undo that; the majority does.
+    start, omega = ScipyRotation.random(random_state=2).as_matrix(), np.array([0.05, -0.03, 0.06])
+    path = np.stack([start @ ScipyRotation.from_rotvec(j * omega).as_matrix() for j in range(13)])
+    encodings = path @ ScipyRotation.from_rotvec(0.02 * np.random.default_rng(4).normal(size=(13, 3))).as_matrix()
+    encodings[7:9] = encodings[7:9] @ np.diag([-1.0, -1.0, 1.0])
+    frames = render(jnp.asarray(path))
+    checked = _evaluation_rollout(monkeypatch, encodings, fit_steps=10, symmetry_check=True)(frames)
+    unchecked = _evaluation_rollout(monkeypatch, encodings, fit_steps=10)(frames)
+    assert _worst_error(checked.predicted_rotations, path[9:]) < 1e-4
+    assert _worst_error(unchecked.predicted_rotations, path[9:]) > 0.1
+    # The encodings the evaluation reports are the encoder's own.
+    np.testing.assert_array_equal(checked.encoded_rotations, encodings)
+
+
+def test_the_symmetry_check_s_rules_are_named():
+    with pytest.raises(ValueError, match="initial_state_symmetry_check must be True or False, got 1"):
+        model.ModelSpec(initial_state_symmetry_check=1)
+    with pytest.raises(ValueError, match="initial_state_symmetry_check=True needs dynamics='lie_poisson'"):
+        model.ModelSpec(dynamics="neural_ode", initial_state_symmetry_check=True)

@@ -149,6 +149,7 @@ def test_decoder_input_octaves_on_the_ray_decoder_are_named_before_work_starts(t
         {"decoder_kind": "ray", "decoder_hidden": (256, 512)},
         {"dynamics": "lstm", "initial_state_frames": 3},
         {"dynamics": "neural_ode", "initial_state_fit_steps": 2},
+        {"dynamics": "lstm", "initial_state_symmetry_check": True},
         {"unpool_with_ground_truth_indices": True, "initial_state_fit_steps": 2},
         {"unpool_with_ground_truth_indices": True, "encoder_context": 2},
         {"unpool_with_ground_truth_indices": True, "decoder_kind": "ray"},

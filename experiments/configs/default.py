@@ -93,6 +93,10 @@ def get_config() -> ml_collections.ConfigDict:
     # conditioning frames, rendered through the decoder from the state's rollout
     # (so3jax/state_fit.py; evaluation only, 0: the paper's state from the encodings).
     config.model.initial_state_fit_steps = 0
+    # Before the state is taken from the encodings, the odd one off by a symmetry of J (a
+    # half-turn about a principal axis) is turned back to agree with the majority
+    # (so3jax/state_fit.py; evaluation only, False: the paper's).
+    config.model.initial_state_symmetry_check = False
     # "lie_poisson" (the model) or the paper's baselines "lstm" and "neural_ode"
     # (so3jax/baselines.py; configs lstm.py and neural_ode.py).
     config.model.dynamics = "lie_poisson"
