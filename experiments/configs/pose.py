@@ -61,6 +61,12 @@ def get_config(preset: str = "uniform_prism"):
     # refit's variables: 30-step MSE 22.76 -> 9.13, 9.17 and 9.16 at 3, 5 and 8 iterations;
     # 5 for bodies that converge slower; BUILD_NOTES.md, "The state fitted to the pixels").
     config.model.initial_state_fit_steps = 5
+    # Before that, an encoding of the state's five off by a half-turn about a principal axis
+    # of J (a symmetry Euler's equations carry along, which no fit leaves) turned back to
+    # agree with the majority (so3jax/state_fit.py). Chosen on validation (uniform prism:
+    # 30-step MSE 7.64 -> 6.35, one of 100 trajectories changed, 135.9 -> 6.5; train 6.60 ->
+    # 6.56; BUILD_NOTES.md, "The encoder's gross misses, and the state taken from them").
+    config.model.initial_state_symmetry_check = True
     # After the fine-tuning, the decoder alone on the encoder's own rotations
     # (so3jax/decoder_refit.py; 515 s with the cores shared). Chosen on validation (nu prism, with the
     # state fitted to the pixels: floor 5.43, 5.21 and 4.93 at 3000, 6000 and 12000 steps,
