@@ -36,6 +36,7 @@ def get_config():
     config.model.initial_state_frames = 2
     config.decoder_refit.steps = 0
     config.model.decoder_hidden = networks.PAPER_DECODER_HIDDEN  # pose.py's wider decoder: likewise
+    config.model.initial_state_symmetry_check = False  # pose.py's symmetry check: likewise
     # The rollout's state fitted to the two conditioning frames' pixels at evaluation, as in
     # pose.py (so3jax/state_fit.py). Chosen on validation: evaluated on one quickstart
     # checkpoint, the 30-step MSE 44.38 -> 23.02 (README.md, "Two commands").
