@@ -36,7 +36,10 @@ def get_config():
     config.model.initial_state_frames = 2
     config.decoder_refit.steps = 0
     config.model.decoder_hidden = networks.PAPER_DECODER_HIDDEN  # pose.py's wider decoder: likewise
-    config.model.initial_state_symmetry_check = False  # pose.py's symmetry check: likewise
+    # pose.py's symmetry check: off, as the README figures were measured. Evaluated with it on
+    # one quickstart checkpoint (2026-12-19), no validation or test trajectory changed: of a
+    # two-frame window's split vote, the later frame's side wins (state_fit.agree_by_symmetries).
+    config.model.initial_state_symmetry_check = False
     # The rollout's state fitted to the two conditioning frames' pixels at evaluation, as in
     # pose.py (so3jax/state_fit.py). Chosen on validation: evaluated on one quickstart
     # checkpoint, the 30-step MSE 44.38 -> 23.02 (README.md, "Two commands").
