@@ -24,11 +24,12 @@ the step only where ``C`` falls (``lambda / 3`` then, ``lambda * 10`` otherwise)
 never rises. A fixed number of iterations, no data-dependent control flow, so the fit
 jits and vmaps over trajectories.
 
-A local fit cannot leave a wrong basin, and the encoder's rare gross errors are of one
-kind: an encoding turned by half a turn about one of ``J``'s principal axes (on the
-uniform prism, 31 of 7,000 test frames more than 1 rad off, each within ~0.2 rad of such
-a turn). Those turns ``S`` are the symmetries of the inertia (``S J S^T = J``; for
-distinct moments exactly the identity and the three half-turns, `inertia_symmetries`),
+A local fit cannot leave a wrong basin, and the encoder's rare gross errors are mostly of
+one kind: an encoding turned by about half a turn about one of ``J``'s principal axes (on
+the uniform prism, 31 of 7,000 test frames are more than 1 rad off; 25 of them are nearer
+such a turn than the truth, and the median angle of the 31 to their nearest one is 0.65
+rad). Those turns ``S`` are the symmetries of the inertia (``S J S^T = J``; for distinct
+moments exactly the identity and the three half-turns, `inertia_symmetries`),
 and Euler's equations carry them along: if ``(R_t, Pi_t)`` is a solution, so is
 ``(R_t S, S^T Pi_t)``. So no dynamics term can tell them apart. But a trajectory's
 encodings can: before the state is taken from them, `agree_by_symmetries` turns the odd
