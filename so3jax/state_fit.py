@@ -93,10 +93,13 @@ def agree_by_symmetries(rotations: Float[Array, "n 3 3"], symmetries: Float[Arra
     """The rotations of a few frames of one trajectory turned, in the body frame, to agree with their majority.
 
     Frames a few hundredths of a radian apart are far nearer each other than a half-turn.
-    So each rotation takes the symmetry that brings it nearest the middle one; the
-    symmetry most of them took is the majority's (the middle's own on a tie, then the
+    So each rotation takes the symmetry that brings it nearest a reference one; the
+    symmetry most of them took is the majority's (the reference's own on a tie, then the
     first), and every rotation is turned to agree with the majority: an encoding that
-    agrees already is kept as it is.
+    agrees already is kept as it is. The reference is the window's medoid, the rotation
+    with the largest summed ``tr(R_i^T R_j)`` over the others (the middle one on a tie):
+    a reference that is itself a gross miss not near any half-turn would make every other
+    rotation's choice arbitrary.
 
     The pixels do not choose. A half-turn can draw the body's frame nearly as the truth
     does (on the uniform prism, about its largest moment: a window's drawn error 47.3
@@ -113,12 +116,17 @@ def agree_by_symmetries(rotations: Float[Array, "n 3 3"], symmetries: Float[Arra
       The `SymmetryChoice`.
     """
     count, options = rotations.shape[0], symmetries.shape[0]
-    candidates = jnp.einsum("nij,kjl->nkil", rotations, symmetries)
     # tr(A^T B) = 1 + 2 cos(angle between A and B): the largest is the nearest.
-    nearness = jnp.einsum("ij,nkij->nk", rotations[count // 2], candidates)
-    agreeing = jnp.argmax(nearness, axis=1)  # the middle's own is the identity
+    pairwise = jnp.einsum("nij,mij->nm", rotations, rotations)
+    pairwise = jnp.where(jnp.eye(count, dtype=bool), 0.0, pairwise + pairwise.T)  # so two frames tie exactly
+    summed = jnp.sum(pairwise, axis=1)
+    order = jnp.asarray([(count // 2 + shift) % count for shift in range(count)])  # the middle first
+    reference = order[jnp.argmax(summed[order])]
+    candidates = jnp.einsum("nij,kjl->nkil", rotations, symmetries)
+    nearness = jnp.einsum("ij,nkij->nk", rotations[reference], candidates)
+    agreeing = jnp.argmax(nearness, axis=1)  # the reference's own is the identity
     votes = jnp.sum(jax.nn.one_hot(agreeing, options, dtype=jnp.int32), axis=0)
-    # The majority is at R_mid S_g^T; the first maximum of the votes, the identity first.
+    # The majority is at R_ref S_g^T; the first maximum of the votes, the identity first.
     majority = jnp.argmax(votes)
     turns = symmetries[agreeing] @ symmetries[majority].T
     return SymmetryChoice(rotations=rotations @ turns, turns=turns)

@@ -198,6 +198,22 @@ def test_the_odd_encodings_are_turned_back_to_the_majority_and_an_agreeing_windo
     np.testing.assert_allclose(agreed.rotations, clean @ symmetries[3], atol=1e-12)
 
 
+def test_a_middle_encoding_far_off_any_half_turn_does_not_turn_the_others(x64):
+    # The middle encoding is 2.1 rad off about an axis that is none of J's, as the nu
+    # cube's worst window was; the one before it is off by a half-turn. The reference is
+    # the window's medoid, so the good ones stay and the half-turned one is turned back.
+    flips = np.array([0, 2, 0, 0, 0])
+    clean, symmetries = _window_and_symmetries(flips)
+    encodings = clean @ symmetries[flips]
+    encodings[2] = encodings[2] @ ScipyRotation.from_rotvec(2.1 * np.array([0.6, 0.64, 0.48])).as_matrix()
+    agreed = state_fit.agree_by_symmetries(jnp.asarray(encodings), jnp.asarray(symmetries))
+    np.testing.assert_allclose(np.asarray(agreed.rotations)[[0, 1, 3, 4]], clean[[0, 1, 3, 4]], atol=1e-12)
+    # The far one takes whichever of its four turns is nearest the others.
+    turned = encodings[2] @ symmetries
+    spread = [sum(np.trace(candidate.T @ clean[j]) for j in (0, 1, 3, 4)) for candidate in turned]
+    np.testing.assert_allclose(agreed.rotations[2], turned[int(np.argmax(spread))], atol=1e-12)
+
+
 def test_the_evaluation_turns_back_encodings_off_by_a_half_turn_before_its_fit(monkeypatch, x64):
     # Two of the five encodings the state is taken from are off by a half-turn about a
     # principal axis of J (J = I at initialisation: eigh's axes are the body axes), as the
