@@ -66,6 +66,10 @@ def get_config(preset: str = "uniform_prism"):
     # agree with the majority (so3jax/state_fit.py). Chosen on validation (uniform prism:
     # 30-step MSE 7.64 -> 6.35, one of 100 trajectories changed, 135.9 -> 6.5; train 6.60 ->
     # 6.56; BUILD_NOTES.md, "The encoder's gross misses, and the state taken from them").
+    # The majority is taken against the window's medoid, not its middle: on the nu cube's
+    # validation split a middle 2.1 rad off made one trajectory 37.0 -> 99.6, the medoid
+    # leaves it (the uniform prism's, nu prism's and custom box's unchanged; BUILD_NOTES.md,
+    # "The reference of the majority").
     config.model.initial_state_symmetry_check = True
     # After the fine-tuning, the decoder alone on the encoder's own rotations
     # (so3jax/decoder_refit.py; 515 s with the cores shared). Chosen on validation (nu prism, with the
