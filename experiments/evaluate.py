@@ -1,7 +1,7 @@
 """Evaluates a trained run: ``python -m experiments.evaluate --workdir=DIR``.
 
     python -m experiments.evaluate --workdir=runs/cpu/uniform_prism/model [--checkpoint=best]
-        [--initial_state_fit_steps=N] [--[no]initial_state_symmetry_check]
+        [--initial_state_fit_steps=N] [--[no]initial_state_symmetry_check] [--initial_state_consensus_angle=RAD]
 
 Scores the train and test splits with the paper's 30-step rollout protocol (the frames
 are in so3jax/evaluate.py's docstring), writes ``DIR/eval.json`` and ``DIR/figures/``
@@ -40,6 +40,15 @@ _SYMMETRY_CHECK = flags.DEFINE_boolean(
 )
 
 
+_CONSENSUS = flags.DEFINE_float(
+    "initial_state_consensus_angle",
+    None,
+    "Overrides the run's config.model.initial_state_consensus_angle: the encodings the rollout's state is "
+    "taken from that lie further than this many radians from the window's consensus line are replaced by "
+    "the line through the others (so3jax/state_fit.py; 0: off).",
+)
+
+
 def main(argv):
     del argv
     logging.set_verbosity(logging.WARNING)
@@ -51,6 +60,7 @@ def main(argv):
             defaults=default.get_config(),
             initial_state_fit_steps=_FIT_STEPS.value,
             initial_state_symmetry_check=_SYMMETRY_CHECK.value,
+            initial_state_consensus_angle=_CONSENSUS.value,
             notify=print,
         )
     except command_line.USER_ERRORS as error:

@@ -145,6 +145,8 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
         window = encoded[frame_of(first - k) : frame_of(first)]
         if spec.initial_state_symmetry_check:
             window = state_fit.agree_by_symmetries(window, state_fit.inertia_symmetries(inertia_tensor)).rotations
+        if spec.initial_state_consensus_angle:
+            window = state_fit.replace_by_consensus(window, spec.initial_state_consensus_angle).rotations
         start = model.initial_state_from_encodings(
             window, inertia_tensor, spec.frame_dt,
             solver=spec.solver, substeps=spec.rk4_substeps, frames_before=first - k - begin,

@@ -103,6 +103,9 @@ class ModelSpec:
         odd one off by a symmetry of ``J`` (a half-turn about a principal axis) is turned
         back to agree with the majority (`so3jax.state_fit.agree_by_symmetries`;
         evaluation only, off: the paper's).
+      initial_state_consensus_angle: then the encodings further than this many radians
+        from the window's consensus line are replaced by the line through the others
+        (`so3jax.state_fit.replace_by_consensus`; evaluation only, 0: off, the paper's).
     """
 
     image_size: int = 28
@@ -125,6 +128,7 @@ class ModelSpec:
     initial_state_frames: int = 2
     initial_state_fit_steps: int = 0
     initial_state_symmetry_check: bool = False
+    initial_state_consensus_angle: float = 0.0
 
     def __post_init__(self):
         check_spec_fields(lambda field: getattr(self, field))
@@ -158,6 +162,7 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
         value("initial_state_fit_steps"), value("initial_state_frames"), value("encoder_context")
     )  # fmt: skip
     symmetry_check = value("initial_state_symmetry_check")
+    consensus = value("initial_state_consensus_angle")
     if dyn not in DYNAMICS_PARAMS:
         raise ValueError(f"{name('dynamics')} must be one of {sorted(DYNAMICS_PARAMS)}, got {dyn!r}")
     if not (isinstance(octaves, int) and octaves >= 0):
@@ -172,6 +177,10 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
         raise ValueError(f"{name('initial_state_frames')} must be an integer of at least 2, got {state_frames!r}")
     if not isinstance(symmetry_check, bool):
         raise ValueError(f"{name('initial_state_symmetry_check')} must be True or False, got {symmetry_check!r}")
+    if not (isinstance(consensus, (int, float)) and not isinstance(consensus, bool) and 0 <= consensus < math.pi):
+        raise ValueError(
+            f"{name('initial_state_consensus_angle')} must be an angle in [0, pi) radians (0: off), got {consensus!r}"
+        )
     if not (isinstance(context, int) and context >= 1):
         raise ValueError(f"{name('encoder_context')} must be a positive integer (frames), got {context!r}")
     # Fields that only the mirror decoder, or only the rigid-body state, uses: set away from
@@ -189,6 +198,7 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
         ("initial_state_fit_steps", fit_steps),
         ("initial_state_frames", state_frames),
         ("initial_state_symmetry_check", symmetry_check),
+        ("initial_state_consensus_angle", consensus),
     ):
         if shown != SPEC_DEFAULTS[field] and dyn != "lie_poisson":
             raise ValueError(

@@ -500,6 +500,8 @@ def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
         variants.append(f"state fitted to the conditioning pixels ({steps} step{'s' if steps != 1 else ''})")
     if spec.initial_state_symmetry_check:
         variants.append("encodings turned by J's symmetries to agree")
+    if spec.initial_state_consensus_angle:
+        variants.append(f"encodings {spec.initial_state_consensus_angle:g} rad off the window's consensus replaced")
     if refit_steps > 0:
         variants.append(f"decoder refit {refit_steps} steps")
     if config.recipe.get("seq_len_curriculum", ""):
@@ -520,6 +522,7 @@ def evaluate_workdir(
     chunk: int = 32,
     initial_state_fit_steps: int | None = None,
     initial_state_symmetry_check: bool | None = None,
+    initial_state_consensus_angle: float | None = None,
     notify=logging.warning,
 ) -> dict:
     """Evaluates a trained run and writes ``eval.json`` and ``figures/`` into its workdir.
@@ -536,6 +539,9 @@ def evaluate_workdir(
       initial_state_symmetry_check: overrides the run's
         ``config.model.initial_state_symmetry_check`` (`so3jax.state_fit.agree_by_symmetries`;
         evaluation only, as the fit).
+      initial_state_consensus_angle: overrides the run's
+        ``config.model.initial_state_consensus_angle`` (`so3jax.state_fit.replace_by_consensus`;
+        evaluation only, as the fit).
       notify: receives the lines about skipped checkpoints and a torn metrics line.
 
     Returns:
@@ -551,7 +557,10 @@ def evaluate_workdir(
         config.model.initial_state_fit_steps = initial_state_fit_steps
     if initial_state_symmetry_check is not None:
         config.model.initial_state_symmetry_check = initial_state_symmetry_check
-    if initial_state_fit_steps is not None or initial_state_symmetry_check is not None:
+    if initial_state_consensus_angle is not None:
+        config.model.initial_state_consensus_angle = initial_state_consensus_angle
+    overrides = (initial_state_fit_steps, initial_state_symmetry_check, initial_state_consensus_angle)
+    if any(override is not None for override in overrides):
         train.validate_config(config)
     dataset = data.load_dataset(config.dataset.path)
     # The data the run trained on, or refuse: a dataset regenerated since is another one.
@@ -610,6 +619,7 @@ def evaluate_workdir(
             "initial_state_frames": spec.initial_state_frames,
             "initial_state_fit_steps": spec.initial_state_fit_steps,
             "initial_state_symmetry_check": spec.initial_state_symmetry_check,
+            "initial_state_consensus_angle": spec.initial_state_consensus_angle,
             "dynamics_parameter_count": baselines.parameter_count(dynamics_params),
             "loss_weights": {name: float(value) for name, value in config.loss_weights.items()},
         },

@@ -42,7 +42,8 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+import numpy as np
+from jaxtyping import Array, Bool, Float
 
 from so3jax import dynamics, so3
 
@@ -130,6 +131,63 @@ def agree_by_symmetries(rotations: Float[Array, "n 3 3"], symmetries: Float[Arra
     majority = jnp.argmax(votes)
     turns = symmetries[agreeing] @ symmetries[majority].T
     return SymmetryChoice(rotations=rotations @ turns, turns=turns)
+
+
+class Consensus(NamedTuple):
+    """What `replace_by_consensus` returns.
+
+    Attributes:
+      rotations: ``(n, 3, 3)`` the window with each outlier replaced by the consensus line.
+      outliers: ``(n,)`` True where a rotation was replaced.
+    """
+
+    rotations: Float[Array, "n 3 3"]
+    outliers: Bool[Array, " n"]
+
+
+def replace_by_consensus(rotations: Float[Array, "n 3 3"], threshold: float) -> Consensus:
+    """A window's gross misses replaced by the constant-rate line through the rotations that agree.
+
+    A miss that is no symmetry of ``J`` is no turn away from the truth (`agree_by_symmetries`
+    leaves it), and the line fit of `so3jax.model.initial_state_from_encodings` averages it
+    in. So, as RANSAC does: every pair ``(a, b)`` of the window proposes the path of constant
+    body rate through its two rotations, ``R_a exp((j - a) log(R_a^T R_b) / (b - a))``; the
+    rotations within ``threshold`` rad of it are its inliers, and the pair with the most
+    inliers wins (then the smallest summed inlier angle). The least-squares line through the
+    winner's inliers, in the tangent space at ``R_a``, replaces every other rotation; the
+    inliers are kept as they are, so a window that agrees with itself comes back unchanged.
+    Over a few frames the body rate changes little, so the line is the path to first order.
+
+    Args:
+      rotations: ``(n, 3, 3)`` encodings of consecutive frames, ``n >= 2`` (two frames always
+        agree with their own line).
+      threshold: the angle, in radians, within which a rotation agrees with a line.
+
+    Returns:
+      The `Consensus`.
+    """
+    count = rotations.shape[0]
+    pairs = np.array([(a, b) for a in range(count) for b in range(a + 1, count)])  # (p, 2), static
+    frames = jnp.arange(count, dtype=rotations.dtype)
+    firsts, seconds = rotations[pairs[:, 0]], rotations[pairs[:, 1]]
+    rates = so3.log(jnp.swapaxes(firsts, -1, -2) @ seconds) / (pairs[:, 1] - pairs[:, 0])[:, None]  # (p, 3)
+    steps = (frames[None, :] - pairs[:, :1])[..., None] * rates[:, None, :]  # (p, n, 3)
+    proposed = firsts[:, None] @ so3.exp(steps)  # (p, n, 3, 3)
+    angles = so3.rotation_angle(jnp.swapaxes(proposed, -1, -2) @ rotations[None])  # (p, n)
+    agree = angles < threshold
+    counts = jnp.sum(agree, axis=1)
+    spread = jnp.sum(jnp.where(agree, angles, 0.0), axis=1)
+    best = jnp.argmax(jnp.where(counts == jnp.max(counts), -spread, -jnp.inf))
+    inliers, anchor = agree[best], firsts[best]
+    # The least-squares line x_j = x_mean + (j - j_mean) slope through the inliers' tangents.
+    tangents = so3.log(jnp.swapaxes(anchor, -1, -2)[None] @ rotations)  # (n, 3)
+    weights = inliers.astype(rotations.dtype)
+    frame_mean = jnp.sum(weights * frames) / jnp.sum(weights)
+    tangent_mean = jnp.sum(weights[:, None] * tangents, axis=0) / jnp.sum(weights)
+    centred = weights * (frames - frame_mean)
+    slope = jnp.sum(centred[:, None] * (tangents - tangent_mean), axis=0) / jnp.sum(centred * (frames - frame_mean))
+    line = anchor[None] @ so3.exp(tangent_mean + (frames - frame_mean)[:, None] * slope)
+    return Consensus(rotations=jnp.where(inliers[:, None, None], rotations, line), outliers=~inliers)
 
 
 class StateFit(NamedTuple):

@@ -107,11 +107,11 @@ def test_bad_arguments_are_named():
         model.ModelSpec(unpool_with_ground_truth_indices=True, initial_state_fit_steps=3)
 
 
-def _evaluation_rollout(monkeypatch, encodings, fit_steps, symmetry_check=False):
+def _evaluation_rollout(monkeypatch, encodings, fit_steps, symmetry_check=False, consensus_angle=0.0):
     """`evaluate.rollout_trajectory` of frames, jitted, the encoder answering ``encodings``, the blob decoder."""
     spec = model.ModelSpec(
         frame_dt=1.0, initial_state_frames=5, initial_state_fit_steps=fit_steps, rk4_substeps=4,
-        initial_state_symmetry_check=symmetry_check,
+        initial_state_symmetry_check=symmetry_check, initial_state_consensus_angle=consensus_angle,
     )  # fmt: skip
     variables = model.init_variables(spec, key=jax.random.key(0))  # J = I at initialisation
     monkeypatch.setattr(model, "encode_sequence_for_decoding", lambda *args: (jnp.asarray(encodings), None, None))
@@ -229,6 +229,52 @@ def test_the_evaluation_turns_back_encodings_off_by_a_half_turn_before_its_fit(m
     assert _worst_error(unchecked.predicted_rotations, path[9:]) > 0.1
     # The encodings the evaluation reports are the encoder's own.
     np.testing.assert_array_equal(checked.encoded_rotations, encodings)
+
+
+def _constant_rate_path(count, seed=8):
+    start, omega = ScipyRotation.random(random_state=seed).as_matrix(), np.array([0.1, -0.06, 0.08])
+    return np.stack([start @ ScipyRotation.from_rotvec(j * omega).as_matrix() for j in range(count)])
+
+
+def test_gross_misses_near_no_half_turn_are_replaced_by_the_line_through_the_others(x64):
+    # On a path of constant body rate the consensus line through three exact rotations is
+    # the path itself (a closed form), so the two misses come back as the truth.
+    truth = _constant_rate_path(5)
+    encodings = truth.copy()
+    encodings[1] = encodings[1] @ ScipyRotation.from_rotvec([2.3, 0.3, 0.0]).as_matrix()
+    encodings[2] = encodings[2] @ ScipyRotation.from_rotvec([0.0, -1.2, 2.0]).as_matrix()
+    replaced = state_fit.replace_by_consensus(jnp.asarray(encodings), 0.3)
+    np.testing.assert_array_equal(replaced.outliers, [False, True, True, False, False])
+    np.testing.assert_allclose(replaced.rotations, truth, atol=1e-12)
+    # A window that agrees with itself (0.05 rad of noise), or of two frames, is kept bit for bit.
+    noisy = truth @ ScipyRotation.from_rotvec(0.05 * np.random.default_rng(3).normal(size=(5, 3))).as_matrix()
+    kept = state_fit.replace_by_consensus(jnp.asarray(noisy), 0.3)
+    np.testing.assert_array_equal(kept.rotations, noisy)
+    assert not np.any(kept.outliers)
+    np.testing.assert_array_equal(
+        state_fit.replace_by_consensus(jnp.asarray(encodings[:2]), 0.3).rotations, encodings[:2]
+    )
+
+
+def test_the_evaluation_takes_its_state_from_the_encodings_that_agree(monkeypatch, x64):
+    # Two of the five encodings the state is taken from are 2 rad off, about no axis of J.
+    path = _constant_rate_path(13, seed=2)
+    encodings = path @ ScipyRotation.from_rotvec(0.01 * np.random.default_rng(4).normal(size=(13, 3))).as_matrix()
+    encodings[5] = encodings[5] @ ScipyRotation.from_rotvec([1.6, 1.2, 0.0]).as_matrix()
+    encodings[7] = encodings[7] @ ScipyRotation.from_rotvec([0.0, 1.2, -1.6]).as_matrix()
+    frames = render(jnp.asarray(path))
+    agreed = _evaluation_rollout(monkeypatch, encodings, fit_steps=0, consensus_angle=0.3)(frames)
+    averaged = _evaluation_rollout(monkeypatch, encodings, fit_steps=0)(frames)
+    assert _worst_error(agreed.predicted_rotations, path[9:]) < 0.05
+    assert _worst_error(averaged.predicted_rotations, path[9:]) > 0.3
+
+
+def test_the_consensus_angle_s_rules_are_named():
+    for bad in (-0.1, 3.2, True, "0.3"):
+        with pytest.raises(ValueError, match=r"initial_state_consensus_angle must be an angle in \[0, pi\) radians"):
+            model.ModelSpec(initial_state_consensus_angle=bad)
+    with pytest.raises(ValueError, match="initial_state_consensus_angle=0.3 needs dynamics='lie_poisson'"):
+        model.ModelSpec(dynamics="lstm", initial_state_consensus_angle=0.3)
 
 
 def test_the_symmetry_check_s_rules_are_named():

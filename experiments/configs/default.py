@@ -97,6 +97,11 @@ def get_config() -> ml_collections.ConfigDict:
     # half-turn about a principal axis) is turned back to agree with the majority
     # (so3jax/state_fit.py; evaluation only, False: the paper's).
     config.model.initial_state_symmetry_check = False
+    # Then the encodings further than this many radians from the window's consensus line
+    # (the constant-rate path through the pair of encodings most others agree with) are
+    # replaced by the line through the others (so3jax/state_fit.py; evaluation only, 0:
+    # off, the paper's).
+    config.model.initial_state_consensus_angle = 0.0
     # "lie_poisson" (the model) or the paper's baselines "lstm" and "neural_ode"
     # (so3jax/baselines.py; configs lstm.py and neural_ode.py).
     config.model.dynamics = "lie_poisson"
