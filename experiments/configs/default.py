@@ -100,7 +100,9 @@ def get_config() -> ml_collections.ConfigDict:
     # Then the encodings further than this many radians from the window's consensus line
     # (the constant-rate path through the pair of encodings most others agree with) are
     # replaced by the line through the others (so3jax/state_fit.py; evaluation only, 0:
-    # off, the paper's).
+    # off, the paper's). Measured at 0.5 and 0.8 on the pose-first runs of four bodies and
+    # not taken: each moves a few trajectories of 4,000, as many for the worse as for the
+    # better (BUILD_NOTES.md, "A consensus of the window's encodings").
     config.model.initial_state_consensus_angle = 0.0
     # "lie_poisson" (the model) or the paper's baselines "lstm" and "neural_ode"
     # (so3jax/baselines.py; configs lstm.py and neural_ode.py).
