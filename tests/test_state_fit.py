@@ -173,10 +173,14 @@ def test_the_inertia_s_symmetries_are_the_identity_and_scipy_s_half_turns_about_
     np.testing.assert_allclose(turned_momenta, momenta @ symmetries[2], atol=1e-8)
 
 
+def _constant_rate_path(count, seed=8):
+    start, omega = ScipyRotation.random(random_state=seed).as_matrix(), np.array([0.1, -0.06, 0.08])
+    return np.stack([start @ ScipyRotation.from_rotvec(j * omega).as_matrix() for j in range(count)])
+
+
 def _window_and_symmetries(flips):
     """Encodings of a smooth path off by 0.05 rad, each turned by ``symmetries[flips[t]]``."""
-    start, omega = ScipyRotation.random(random_state=8).as_matrix(), np.array([0.1, -0.06, 0.08])
-    truth = np.stack([start @ ScipyRotation.from_rotvec(j * omega).as_matrix() for j in range(len(flips))])
+    truth = _constant_rate_path(len(flips))
     symmetries = np.asarray(state_fit.inertia_symmetries(jnp.asarray(np.diag([0.3, 0.45, 0.6]))))
     noise = ScipyRotation.from_rotvec(0.05 * np.random.default_rng(1).normal(size=(len(flips), 3))).as_matrix()
     return truth @ noise, symmetries
@@ -229,11 +233,6 @@ def test_the_evaluation_turns_back_encodings_off_by_a_half_turn_before_its_fit(m
     assert _worst_error(unchecked.predicted_rotations, path[9:]) > 0.1
     # The encodings the evaluation reports are the encoder's own.
     np.testing.assert_array_equal(checked.encoded_rotations, encodings)
-
-
-def _constant_rate_path(count, seed=8):
-    start, omega = ScipyRotation.random(random_state=seed).as_matrix(), np.array([0.1, -0.06, 0.08])
-    return np.stack([start @ ScipyRotation.from_rotvec(j * omega).as_matrix() for j in range(count)])
 
 
 def test_gross_misses_near_no_half_turn_are_replaced_by_the_line_through_the_others(x64):
