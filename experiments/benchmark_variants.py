@@ -7,7 +7,10 @@
 A benchmark, not a test. Each ``--variant`` is ``LABEL[;KEY=VALUE...]`` with keys
 ``xla_flags`` (the whole ``XLA_FLAGS`` of that variant; without it, `experiments.xla_cpu`'s
 training flags), ``conv_impl``, ``pool_impl``, ``chunk`` (``config.model`` fields; without
-them, the training defaults), ``decoder`` (``config.model.decoder_kind``), ``decoder_hidden`` (two widths, ``256,512``), ``env`` (``NAME=VALUE`` pairs separated by
+them, the training defaults), ``decoder`` (``config.model.decoder_kind``), ``decoder_hidden`` (two widths, ``256,512``),
+``config`` (a config of ``experiments/configs`` with its argument, e.g. ``pose:nu_cube``:
+the step training builds from it, `experiments.train_step_timing.CompiledTrainStep.from_config`,
+here the pose-first fine-tuning step; the model fields above then apply on top of it), ``env`` (``NAME=VALUE`` pairs separated by
 spaces, set in that child's environment, e.g. ``env=GLIBC_TUNABLES=glibc.malloc.hugetlb=1``)
 and ``tree`` (a
 checkout of another so3jax version, e.g. a ``git worktree`` of the commit before a change,
@@ -36,7 +39,7 @@ _ROUNDS = flags.DEFINE_integer("rounds", 4, "interleaved rounds")
 _STEPS = flags.DEFINE_integer("steps", 2, "timed steps a variant and round")
 _WORKER = flags.DEFINE_string("worker", "", "internal: run as the child of this JSON variant")
 
-_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder", "decoder_hidden", "env", "tree")
+_KEYS = ("xla_flags", "conv_impl", "pool_impl", "chunk", "decoder", "decoder_hidden", "config", "env", "tree")
 
 
 def parse_variant(text: str) -> dict:
@@ -50,6 +53,8 @@ def parse_variant(text: str) -> dict:
         variant[key.strip()] = value.strip()
     if "decoder_hidden" in variant:
         variant["decoder_hidden"] = _decoder_hidden(text, variant["decoder_hidden"])
+    if "config" in variant:
+        load_config(variant["config"], text)
     for pair in variant.get("env", "").split():
         if not pair.partition("=")[0] or "=" not in pair:
             raise app.UsageError(f"--variant {text!r}: env pair {pair!r} is not NAME=VALUE")
@@ -64,6 +69,18 @@ def _decoder_hidden(text: str, value: str) -> list[int]:
     if len(widths) != 2 or min(widths) < 1:
         raise app.UsageError(f"--variant {text!r}: decoder_hidden={value!r} is not two positive widths, e.g. 256,512")
     return widths
+
+
+def load_config(name: str, text: str = ""):
+    """``"pose:nu_cube"`` -> ``experiments.configs.pose.get_config("nu_cube")``; a usage error names a bad one."""
+    import importlib
+
+    module, _, argument = name.partition(":")
+    try:
+        config_module = importlib.import_module(f"experiments.configs.{module}")
+    except ImportError:
+        raise app.UsageError(f"--variant {text!r}: config={name!r}: no experiments/configs/{module}.py") from None
+    return config_module.get_config(argument) if argument else config_module.get_config()
 
 
 def parse_shape(text: str) -> tuple[int, int]:
@@ -90,13 +107,26 @@ def worker(variant: dict, batch: int, frames: int) -> None:
     from experiments.train_step_timing import CompiledTrainStep, training_spec
     from so3jax import networks
 
-    spec = training_spec(
-        decoder_kind=variant.get("decoder", "mirror"), conv_impl=variant.get("conv_impl", "auto"),
-        pool_impl=variant.get("pool_impl", "auto"), conv_chunk_size=int(variant.get("chunk", -1)),
-        decoder_hidden=tuple(variant.get("decoder_hidden", networks.PAPER_DECODER_HIDDEN)),
-    )  # fmt: skip
-    windows = np.random.default_rng(0).uniform(size=(batch, frames, 28, 28, 3)).astype(np.float32)
-    step = CompiledTrainStep(spec, jax.numpy.asarray(windows))
+    windows = jax.numpy.asarray(np.random.default_rng(0).uniform(size=(batch, frames, 28, 28, 3)).astype(np.float32))
+    if "config" in variant:
+        config = load_config(variant["config"])
+        fields = {"decoder_kind": "decoder", "conv_impl": "conv_impl", "pool_impl": "pool_impl",
+                  "conv_chunk_size": "chunk", "decoder_hidden": "decoder_hidden"}  # fmt: skip
+        for field, key in fields.items():
+            if key in variant:
+                value = variant[key]
+                config.model[field] = (
+                    int(value) if key == "chunk" else tuple(value) if key == "decoder_hidden" else value
+                )
+        step = CompiledTrainStep.from_config(config, windows)
+        spec = step.spec
+    else:
+        spec = training_spec(
+            decoder_kind=variant.get("decoder", "mirror"), conv_impl=variant.get("conv_impl", "auto"),
+            pool_impl=variant.get("pool_impl", "auto"), conv_chunk_size=int(variant.get("chunk", -1)),
+            decoder_hidden=tuple(variant.get("decoder_hidden", networks.PAPER_DECODER_HIDDEN)),
+        )  # fmt: skip
+        step = CompiledTrainStep(spec, windows)
     metrics = jax.device_get(step.step())
     step.step()
     first = {name: float(metrics[name]) for name in ("total", "ae", "dyn", "latent_rotation", "grad_norm")}

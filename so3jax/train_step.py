@@ -41,9 +41,11 @@ class Recipe:
       lr_warmup_steps: linear learning-rate warm-up steps.
       total_steps: length of the run (for the cosine schedule).
       hold_dynamics: leave the dynamics parameters where they start (the pose-first
-        start's fitted ``J``, `so3jax.pose_init`): their group gets no update.
+        start's fitted ``J``, `so3jax.pose_init`): their group gets no update, and the
+        step computes no gradient for them (``grad_norm`` is the trained ones').
       hold_encoder: leave the encoder's parameters where they start (the pose-first
-        start's amortised encoder); its batch statistics still follow the batches.
+        start's amortised encoder), likewise without their gradient; its batch
+        statistics still follow the batches.
     """
 
     weights: LossWeights = LossWeights()
@@ -122,6 +124,12 @@ def make_optimizer(recipe: Recipe) -> optax.GradientTransformation:
     return optax.multi_transform(groups, labels)
 
 
+def held_parameter_keys(recipe: Recipe) -> frozenset[str]:
+    """The top-level parameter keys the recipe holds where they start (`make_optimizer`)."""
+    held = {"encoder"} if recipe.hold_encoder else set()
+    return frozenset(held | (set(model.DYNAMICS_PARAMS.values()) if recipe.hold_dynamics else set()))
+
+
 def loss_weights_at(step: jax.Array, recipe: Recipe) -> LossWeights:
     """The weights in force at ``step``: warm-up, then a linear ramp, then full."""
     ramp = jnp.clip((step - recipe.ae_warmup_steps + 1) / max(1, recipe.dynamics_ramp_steps), 0.0, 1.0)
@@ -179,7 +187,14 @@ def make_train_step(spec: model.ModelSpec, optimizer: optax.GradientTransformati
       accepted for stochastic recipes and is unused by the paper's deterministic model.
     """
 
+    held = held_parameter_keys(recipe)
+
     def loss_fn(params, batch_stats, windows, weights):
+        # A held group's update is zero whatever its gradient (`make_optimizer`), so its
+        # gradient is not computed: behind `stop_gradient` the encoder's backward pass and
+        # the rollout's (both held in the pose-first fine-tuning) are never traced. The
+        # losses and the trained parameters' gradients are the same.
+        params = {key: jax.lax.stop_gradient(value) if key in held else value for key, value in params.items()}
         variables = {"params": params, "batch_stats": batch_stats}
         prediction, new_stats = model.predict_windows(spec, variables, windows, train=True)
         terms = model.loss_terms(model.predicted_frames(spec, windows), prediction)

@@ -11,6 +11,8 @@ def test_parse_variant_reads_fields_and_environment_pairs():
     assert variant == {"label": "plain", "chunk": "0", "env": "GLIBC_TUNABLES= SO3JAX_NO_HUGE_PAGES=1"}
     assert benchmark_variants.parse_variant("")["label"] == "unnamed"
     assert benchmark_variants.parse_variant("wide;decoder_hidden=256, 512")["decoder_hidden"] == [256, 512]
+    assert benchmark_variants.parse_variant("fine-tune;config=pose:nu_cube")["config"] == "pose:nu_cube"
+    assert benchmark_variants.load_config("pose:nu_cube").dataset.generation.preset == "nu_cube"
 
 
 def test_the_training_spec_takes_the_decoder_widths():
@@ -30,6 +32,7 @@ def test_the_training_spec_takes_the_decoder_widths():
         ("a;decoder_hidden=256", "decoder_hidden='256' is not two positive widths"),
         ("a;decoder_hidden=256,x", "decoder_hidden='256,x'"),
         ("a;decoder_hidden=0,512", "decoder_hidden='0,512'"),
+        ("a;config=no_such_config", "config='no_such_config': no experiments/configs/no_such_config.py"),
     ],
 )
 def test_parse_variant_names_the_bad_field(text, named):

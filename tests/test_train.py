@@ -18,6 +18,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from experiments.configs import test as test_config
@@ -382,3 +383,35 @@ def test_a_finished_run_says_so_and_only_writes_its_report(tiny_dataset, tmp_pat
         f"{tmp_path}: already finished at step 2 (of 2); nothing to train, writing the autoencoder report only"
     ]
     assert (tmp_path / "metrics.jsonl").read_text() == before
+
+
+def test_a_held_group_gets_no_gradient_and_the_rest_trains_as_without_the_hold(tiny_dataset):
+    # The pose-first fine-tuning holds the encoder and J (set_to_zero); their gradients are
+    # not computed (stop_gradient), which must leave the losses and every other gradient as
+    # they are with both groups trained. Plain SGD at rate 1 makes each update the gradient.
+    dataset = data.load_dataset(tiny_dataset)
+    spec = ModelSpec(image_size=28, frame_dt=float(dataset.metadata["dt"]))
+    order = windows.WindowOrder(10, 12, 4, 8, seed=0)
+    batch = windows.gather_windows(jnp.asarray(dataset.images), jnp.asarray(order.batch(0)), 4)
+    optimizer = optax.sgd(1.0)
+    start = train_step.init_train_state(spec, optimizer, key=jax.random.key(0))
+    gradients, metrics, costs = {}, {}, {}
+    for held in (False, True):
+        recipe = train_step.Recipe(hold_encoder=held, hold_dynamics=held)
+        assert train_step.held_parameter_keys(recipe) & set(start.params) == ({"encoder", "inertia"} if held else set())
+        step = jax.jit(train_step.make_train_step(spec, optimizer, recipe))
+        costs[held] = step.lower(start, batch, jax.random.key(0)).cost_analysis()["flops"]
+        state, metrics[held] = step(start, batch, jax.random.key(0))
+        gradients[held] = jax.tree.map(lambda old, new: old - new, start.params, state.params)
+    for name in train_step.LOSS_TERMS + ("total",):
+        np.testing.assert_allclose(metrics[True][name], metrics[False][name], rtol=1e-6, err_msg=name)
+    largest = max(float(jnp.abs(leaf).max()) for leaf in jax.tree.leaves(gradients[False]["decoder"]))
+    chex.assert_trees_all_close(gradients[True]["decoder"], gradients[False]["decoder"], rtol=1e-4, atol=1e-6 * largest)
+    peak = lambda tree: max(float(jnp.abs(leaf).max()) for leaf in jax.tree.leaves(tree))  # noqa: E731
+    for name in ("encoder", "inertia"):
+        assert peak(gradients[True][name]) == 0.0 and peak(gradients[False][name]) > 0.0, name
+    assert np.isclose(
+        metrics[True]["grad_norm"], float(optax.tree.norm(gradients[False]["decoder"])), rtol=1e-4
+    )  # the trained parameters' gradient
+    # The encoder's and the rollout's backward passes are gone from the program.
+    assert costs[True] < 0.85 * costs[False], costs
