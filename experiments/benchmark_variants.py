@@ -105,28 +105,20 @@ def worker(variant: dict, batch: int, frames: int) -> None:
     import numpy as np
 
     from experiments.train_step_timing import CompiledTrainStep, training_spec
-    from so3jax import networks
 
     windows = jax.numpy.asarray(np.random.default_rng(0).uniform(size=(batch, frames, 28, 28, 3)).astype(np.float32))
+    # The config.model fields the variant sets (training_spec takes the same names).
+    fields = {"decoder_kind": "decoder", "conv_impl": "conv_impl", "pool_impl": "pool_impl",
+              "conv_chunk_size": "chunk", "decoder_hidden": "decoder_hidden"}  # fmt: skip
+    convert = {"conv_chunk_size": int, "decoder_hidden": tuple}
+    given = {field: convert.get(field, str)(variant[key]) for field, key in fields.items() if key in variant}
     if "config" in variant:
         config = load_config(variant["config"])
-        fields = {"decoder_kind": "decoder", "conv_impl": "conv_impl", "pool_impl": "pool_impl",
-                  "conv_chunk_size": "chunk", "decoder_hidden": "decoder_hidden"}  # fmt: skip
-        for field, key in fields.items():
-            if key in variant:
-                value = variant[key]
-                config.model[field] = (
-                    int(value) if key == "chunk" else tuple(value) if key == "decoder_hidden" else value
-                )
+        config.model.update(given)
         step = CompiledTrainStep.from_config(config, windows)
-        spec = step.spec
     else:
-        spec = training_spec(
-            decoder_kind=variant.get("decoder", "mirror"), conv_impl=variant.get("conv_impl", "auto"),
-            pool_impl=variant.get("pool_impl", "auto"), conv_chunk_size=int(variant.get("chunk", -1)),
-            decoder_hidden=tuple(variant.get("decoder_hidden", networks.PAPER_DECODER_HIDDEN)),
-        )  # fmt: skip
-        step = CompiledTrainStep(spec, windows)
+        step = CompiledTrainStep(training_spec(**given), windows)
+    spec = step.spec
     metrics = jax.device_get(step.step())
     step.step()
     first = {name: float(metrics[name]) for name in ("total", "ae", "dyn", "latent_rotation", "grad_norm")}
