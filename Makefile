@@ -46,9 +46,10 @@ bench-reference: $(STAMP)
 # One worker a core (at most 4), one test file a worker: module fixtures (the trained
 # workdir of test_evaluate.py) are built once, and the workers share the test run's XLA
 # compilation cache (tests/conftest.py), so a program compiled by one is loaded by the other.
+# Files go out in collection order, which tests/conftest.py starts with the long ones.
 # The 25 slowest set-ups and tests are listed at the end: where the suite's time goes.
 test: $(STAMP)
-	$(PY) -m pytest -q --numprocesses=auto --maxprocesses=4 --dist=loadfile --durations=25
+	$(PY) -m pytest -q --numprocesses=auto --maxprocesses=4 --dist=loadfile --no-loadscope-reorder --durations=25
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check so3jax experiments datagen tests

@@ -71,3 +71,18 @@ def tiny_dataset(tmp_path_factory):
     ]  # fmt: skip
     subprocess.run(command, cwd=REPO, check=True, capture_output=True)
     return out_dir
+
+
+# The files that train runs (module fixtures, subprocesses) take a minute or more each; run
+# first, they let the workers share the short files out at the end instead of one worker
+# finishing a long file alone (pytest-xdist hands out whole files, `--dist=loadfile`, in
+# collection order when the Makefile passes `--no-loadscope-reorder`).
+_LONG_FILES = ("test_train.py", "test_pose_init.py", "test_evaluate.py", "test_model.py", "test_faults.py")
+
+
+def pytest_collection_modifyitems(items):
+    def rank(item):
+        name = item.path.name
+        return _LONG_FILES.index(name) if name in _LONG_FILES else len(_LONG_FILES)
+
+    items.sort(key=rank)  # stable: the order within a file and among the rest is kept

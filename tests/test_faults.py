@@ -1,7 +1,8 @@
 """The run, evaluation and datagen command lines under faults, with real processes.
 
 A run killed with SIGKILL at its step-8 checkpoint resumes to the same parameters as an
-uninterrupted run, marks the first metrics row after the resume, and holds its workdir
+uninterrupted run (through a window curriculum whose second stage starts after the resume
+point), marks the first metrics row after the resume, and holds its workdir
 against a second run meanwhile; a damaged checkpoint is skipped for the one before it; a
 full and a read-only disk, an unknown config field and a killed datagen each end in one
 line. The slow runs are made once, by the module fixture.
@@ -28,7 +29,10 @@ from so3jax import data, metrics_log, report, train
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The same XLA flags in every process, so the parameters can be compared bit for bit.
 ENVIRONMENT = dict(os.environ, SO3JAX_NO_YNN="1")
-OVERRIDES = ["--config.training.log_every=3"]
+# A window curriculum whose second stage (from step index 6) starts after the resume point
+# (step 4): a resumed run must draw the same windows of the same lengths as a straight one.
+CURRICULUM = "0:3,6:4"
+OVERRIDES = ["--config.training.log_every=3", f"--config.recipe.seq_len_curriculum={CURRICULUM}"]
 
 # Trains like experiments.run, but SIGKILLs itself as the step-8 checkpoint is saved.
 KILLED_RUN = """
@@ -48,6 +52,7 @@ checkpoints.RunCheckpoints.save = save_or_die
 config = test_config.get_config()
 config.dataset.path = sys.argv[1]
 config.training.log_every = 3
+config.recipe.seq_len_curriculum = sys.argv[3]
 train.train_and_evaluate(config, sys.argv[2])
 """
 
@@ -56,6 +61,7 @@ def _config(dataset_dir):
     config = test_config.get_config()
     config.dataset.path = str(dataset_dir)
     config.training.log_every = 3
+    config.recipe.seq_len_curriculum = CURRICULUM
     return config
 
 
@@ -72,7 +78,7 @@ def runs(tiny_dataset, tmp_path_factory):
     root = tmp_path_factory.mktemp("faults")
     straight = train.train_and_evaluate(_config(tiny_dataset), root / "straight")
     killed = subprocess.run(
-        [sys.executable, "-c", KILLED_RUN, str(tiny_dataset), str(root / "resumed")],
+        [sys.executable, "-c", KILLED_RUN, str(tiny_dataset), str(root / "resumed"), CURRICULUM],
         cwd=REPO, env=ENVIRONMENT, capture_output=True, text=True,
     )  # fmt: skip
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
@@ -133,6 +139,10 @@ def test_a_killed_run_resumes_to_the_same_parameters_and_marks_the_first_row(run
     np.testing.assert_allclose(
         train_rows[8]["total"], [r for r in straight_rows if r["step"] == 8][0]["total"], rtol=1e-6
     )
+    # The curriculum's second stage starts at step index 6, so step 7 is the first of length 4.
+    lengths = lambda rows: [(r["step"], r["seq_len"]) for r in rows if r["split"] == "train"]  # noqa: E731
+    assert lengths(straight_rows) == lengths(rows) == [(3, 3), (6, 3), (8, 4)]
+    assert any((runs["root"] / "straight" / "checkpoints" / "best").iterdir())
 
 
 def test_a_second_run_on_a_held_workdir_names_the_holder_and_exits(runs):
@@ -161,6 +171,7 @@ def test_a_damaged_newest_checkpoint_is_skipped_by_evaluation_and_resume(runs):
     assert any("resumed from step 4 of 8" in line for line in heard)
     assert (workdir / "checkpoints" / "damaged" / "latest-8").is_dir()
     chex.assert_trees_all_equal(jax.device_get(state.params), jax.device_get(runs["straight"].params))
+    chex.assert_trees_all_equal(jax.device_get(state.opt_state), jax.device_get(runs["straight"].opt_state))
     # With every latest checkpoint damaged, evaluation names each and points at the best one.
     for path in (workdir / "checkpoints" / "latest").rglob("*"):
         if path.is_file() and path.parent.name == "d":

@@ -185,15 +185,21 @@ def test_angular_velocity_of_identical_frames_is_zero_with_finite_gradient():
     np.testing.assert_allclose(jacobian, np.eye(3), atol=1e-6)
 
 
+# Jitted once for every angle below: check_grads evaluates each dozens of times, which op by
+# op costs seconds.
+_log_exp = jax.jit(lambda w: so3.log(so3.exp(w)))
+_rate_from = jax.jit(
+    lambda u, v: so3.angular_velocity(so3.exp(jnp.array([0.4, -1.1, 2.0], u.dtype)), so3.gram_schmidt(u, v), 1e-3)
+)
+
+
 @pytest.mark.parametrize("angle", [0.0, 1e-6, 1e-3, 0.5, 2.5])
 def test_log_and_angular_velocity_gradients_match_finite_differences(x64, angle):
     axis = jnp.array([0.2, 0.7, -0.4]) / jnp.linalg.norm(jnp.array([0.2, 0.7, -0.4]))
-    check_grads(
-        lambda w: so3.log(so3.exp(w)), (axis * angle + jnp.array([1e-9, 0.0, 0.0]),), order=2, modes=("fwd", "rev")
-    )
+    check_grads(_log_exp, (axis * angle + jnp.array([1e-9, 0.0, 0.0]),), order=2, modes=("fwd", "rev"))
     rotation_0 = so3.exp(jnp.array([0.4, -1.1, 2.0]))
     check_grads(
-        lambda u, v: so3.angular_velocity(rotation_0, so3.gram_schmidt(u, v), 1e-3),
+        _rate_from,
         so3.s2s2_from_rotation(rotation_0 @ so3.exp(axis * angle)),
         order=1,
         modes=("rev",),

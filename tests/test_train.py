@@ -1,4 +1,4 @@
-"""so3jax.train and so3jax.train_step on the test config: learning, resume, sharding, NaN.
+"""so3jax.train and so3jax.train_step on the test config: learning, sharding, NaN, refusals.
 
 One tiny dataset is generated per test run with the datagen command line (the
 `tiny_dataset` fixture of conftest.py); each run here trains a few steps of the test
@@ -63,28 +63,6 @@ def test_train_step_traces_once_and_loss_decreases(tiny_dataset):
     assert totals[-5:, 0].mean() < 0.7 * totals[:5, 0].mean(), totals[:, 0]
     assert totals[-5:, 1].mean() < 0.7 * totals[:5, 1].mean(), totals[:, 1]
     assert metrics["inverse_inertia"].shape == (3, 3) and metrics["normalised_moments"].shape == (3,)
-
-
-def test_resumed_run_ends_with_the_same_parameters_as_an_uninterrupted_one(tiny_dataset, tmp_path):
-    # A window curriculum whose second stage starts after the resume point: the resumed
-    # run must draw the same windows of the same lengths as the uninterrupted one.
-    curriculum = dict(recipe__seq_len_curriculum="0:3,6:4")
-    straight = train.train_and_evaluate(make_config(tiny_dataset, **curriculum), tmp_path / "straight")
-    train.train_and_evaluate(make_config(tiny_dataset, training__num_steps=4, **curriculum), tmp_path / "resumed")
-    assert (tmp_path / "resumed" / "checkpoints" / "latest" / "4").is_dir()
-    resumed = train.train_and_evaluate(make_config(tiny_dataset, **curriculum), tmp_path / "resumed")
-    assert int(resumed.step) == int(straight.step) == 8
-    chex.assert_trees_all_close(jax.device_get(resumed.params), jax.device_get(straight.params), rtol=1e-6, atol=1e-7)
-    chex.assert_trees_all_close(
-        jax.device_get(resumed.opt_state), jax.device_get(straight.opt_state), rtol=1e-6, atol=1e-7
-    )
-    # Both runs logged the same metrics at step 8, and the best checkpoint exists.
-    last = lambda workdir: [r for r in metrics_log.read_metrics(workdir / "metrics.jsonl") if r["split"] == "train"][-1]  # noqa: E731
-    assert last(tmp_path / "resumed")["step"] == last(tmp_path / "straight")["step"] == 8
-    logged = [r["seq_len"] for r in metrics_log.read_metrics(tmp_path / "straight" / "metrics.jsonl") if "seq_len" in r]
-    assert logged == [3, 3, 3, 4]  # logged after steps 2, 4, 6 and 8; stage 2 starts at step index 6
-    np.testing.assert_allclose(last(tmp_path / "resumed")["total"], last(tmp_path / "straight")["total"], rtol=1e-5)
-    assert any((tmp_path / "straight" / "checkpoints" / "best").iterdir())
 
 
 def test_nonfinite_loss_stops_the_run_naming_step_and_term(tiny_dataset, tmp_path, monkeypatch):
