@@ -77,6 +77,11 @@ def get_config(preset: str = "uniform_prism"):
     # 30-step MSE 9.10, 8.97 and 8.40; longer did not fit the 60-minute budget's margin;
     # BUILD_NOTES.md, "The state fitted to the pixels").
     config.decoder_refit.steps = 12000
+    # Its peak step size (Adam, a cosine decay to 1 %): chosen on validation (nu cube, the
+    # default's checkpoint, the refit rerun at each rate: 30-step MSE 5.68, 5.26, 4.89, 4.60
+    # and 4.90 at 3e-4, 1e-3, 2e-3, 4e-3 and 8e-3, floor 5.44, 4.98, 4.72, 4.45 and 4.56; the
+    # same time a step; BUILD_NOTES.md, "The refit's step size").
+    config.decoder_refit.learning_rate = 4e-3
     # The decoder's two hidden layers widened from the paper's 84 and 120 to 256 and 512 (the
     # decoder still sees the rotation alone). Chosen on validation (uniform prism, one command
     # from a clean workdir each: floor 3.74 against 4.42, 30-step MSE 7.64 against 8.43, the
