@@ -187,9 +187,10 @@ def test_angular_velocity_of_identical_frames_is_zero_with_finite_gradient():
 
 # Jitted once for every angle below: check_grads evaluates each dozens of times, which op by
 # op costs seconds.
+_OMEGA_0 = (0.4, -1.1, 2.0)  # the first rotation of the angular-velocity check, as a rotation vector
 _log_exp = jax.jit(lambda w: so3.log(so3.exp(w)))
 _rate_from = jax.jit(
-    lambda u, v: so3.angular_velocity(so3.exp(jnp.array([0.4, -1.1, 2.0], u.dtype)), so3.gram_schmidt(u, v), 1e-3)
+    lambda u, v: so3.angular_velocity(so3.exp(jnp.array(_OMEGA_0, u.dtype)), so3.gram_schmidt(u, v), 1e-3)
 )
 
 
@@ -197,7 +198,7 @@ _rate_from = jax.jit(
 def test_log_and_angular_velocity_gradients_match_finite_differences(x64, angle):
     axis = jnp.array([0.2, 0.7, -0.4]) / jnp.linalg.norm(jnp.array([0.2, 0.7, -0.4]))
     check_grads(_log_exp, (axis * angle + jnp.array([1e-9, 0.0, 0.0]),), order=2, modes=("fwd", "rev"))
-    rotation_0 = so3.exp(jnp.array([0.4, -1.1, 2.0]))
+    rotation_0 = so3.exp(jnp.array(_OMEGA_0))
     check_grads(
         _rate_from,
         so3.s2s2_from_rotation(rotation_0 @ so3.exp(axis * angle)),
