@@ -18,6 +18,25 @@ atomic; a rerun continues from the last saved step to the same result as one wit
 break, and a changed setting or a changed start (another fine-tuned checkpoint) starts
 the stage afresh. `apply` puts a finished refit's decoder onto the variables of the
 checkpoint it started from, and onto no other.
+
+**Rigid-body rounds.** A decoder fitted at the encoder's rotations learns the encoder's
+systematic errors with the frames: where the encoder reads a view ``b`` radians off, the
+decoder draws that view at the rotation ``b`` off. Measured on the uniform prism, the fit
+of the evaluation's state to nine frames' pixels (`so3jax.state_fit`), started from the
+aligned true state, moves 0.054 rad away from it, and the 30-step error from that state
+rises from 2.95 to 5.52 (x1e-3). So ``rigid_rounds`` rounds follow the refit. Each cuts
+every training trajectory into windows of ``rigid_window`` frames (the last one ending at
+the trajectory's end, overlapping its neighbour), takes each window's state from the five
+encodings at its middle (`so3jax.state_fit.agree_by_symmetries`, then
+`so3jax.model.initial_state_from_encodings`, rolled back to its first frame), refines it
+against the pixels of every ``rigid_stride``-th of its frames through the current decoder
+(``rigid_fit_steps`` iterations of `so3jax.state_fit.fit_initial_state`, ``J`` the
+model's), and trains the decoder ``rigid_steps`` steps (peak ``rigid_learning_rate``) on
+the rolled-out windows' rotations in place of the encodings. A rigid-body path over a
+window cannot follow a bias that changes with the view, so each round's labels are
+nearer the rigid-body motion the frames show than the encodings are, and the decoder
+moves with them (bundle adjustment, alternated). Each round's labels are cached
+(``rigid_R.npz``) before its first step, so a resumed refit continues the same round.
 """
 
 import dataclasses
@@ -34,11 +53,17 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from so3jax import atomic, model, pose_init
+from so3jax import atomic, dynamics, inertia, model, pose_init, so3, state_fit
 
 REFIT_DIR = "decoder_refit"
 _ENCODINGS, _STATE, _DECODER, _REPORT = "encodings.npz", "state.msgpack", "decoder.msgpack", "report.json"
 _FIGURES = ("steps", "seconds", "mse", "start", "decoder")  # a finished refit's entries of report.json
+_ROUNDS = "rigid_rounds"  # and, with rigid-body rounds, each round's figures
+STATE_FRAMES = 5  # encodings at a window's middle that its start is taken from
+
+
+def _rigid_labels_path(cache_dir: pathlib.Path, index: int) -> pathlib.Path:
+    return cache_dir / f"rigid_{index}.npz"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,21 +76,45 @@ class RefitSpec:
         that have their encoder context.
       learning_rate: Adam's peak step size (cosine decay to 1 % of it over ``steps``).
       checkpoint_every: steps between saves of the stage's state.
+      rigid_rounds: rigid-body rounds after the refit (module docstring; 0: none).
+      rigid_steps: Adam steps a round (a cosine decay of its own).
+      rigid_learning_rate: a round's peak step size.
+      rigid_window: frames a window (clipped to the trajectories' length).
+      rigid_stride: every ``rigid_stride``-th frame of a window enters its fit.
+      rigid_fit_steps: Levenberg-Marquardt iterations of a window's fit.
     """
 
     steps: int = 3000
     batch: int = 64
     learning_rate: float = 3e-4
     checkpoint_every: int = 500
+    rigid_rounds: int = 0
+    rigid_steps: int = 4000
+    rigid_learning_rate: float = 1e-3
+    rigid_window: int = 24
+    rigid_stride: int = 3
+    rigid_fit_steps: int = 3
 
     def __post_init__(self):
-        if not (isinstance(self.steps, int) and self.steps >= 0):
-            raise ValueError(f"RefitSpec.steps must be a non-negative integer, got {self.steps!r}")
-        for name in ("batch", "checkpoint_every"):
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) > 0):
-                raise ValueError(f"RefitSpec.{name} must be a positive integer, got {getattr(self, name)!r}")
-        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
-            raise ValueError(f"RefitSpec.learning_rate must be finite and positive, got {self.learning_rate!r}")
+        for name in ("steps", "rigid_rounds", "rigid_fit_steps"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+                raise ValueError(f"RefitSpec.{name} must be a non-negative integer, got {value!r}")
+        for name in ("batch", "checkpoint_every", "rigid_steps", "rigid_stride"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
+                raise ValueError(f"RefitSpec.{name} must be a positive integer, got {value!r}")
+        if not (isinstance(self.rigid_window, int) and self.rigid_window >= STATE_FRAMES):
+            raise ValueError(f"RefitSpec.rigid_window must be an integer >= {STATE_FRAMES}, got {self.rigid_window!r}")
+        for name in ("learning_rate", "rigid_learning_rate"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"RefitSpec.{name} must be finite and positive, got {value!r}")
+
+    @property
+    def total_steps(self) -> int:
+        """The refit's steps and every round's."""
+        return self.steps + self.rigid_rounds * self.rigid_steps
 
 
 def fingerprint(variables: model.Variables) -> str:
@@ -94,6 +143,11 @@ def _with_decoder(variables: model.Variables, decoder_params, decoder_stats) -> 
     }
 
 
+def _optimizer(steps: int, peak: float) -> optax.GradientTransformation:
+    """Adam on a cosine decay from ``peak`` to 1 % of it over ``steps``."""
+    return optax.adam(optax.cosine_decay_schedule(peak, max(1, steps), alpha=0.01))
+
+
 def make_refit_step(
     spec: RefitSpec, model_spec: model.ModelSpec, variables: model.Variables, frames: np.ndarray, rotations: np.ndarray
 ) -> tuple[optax.GradientTransformation, Callable]:
@@ -117,7 +171,7 @@ def make_refit_step(
             f"the refit needs (N, T, H, W, 3) frames and (N, T, 3, 3) rotations, got {frames.shape} and {rotations.shape}"
         )
     count = frames.shape[1]
-    optimizer = optax.adam(optax.cosine_decay_schedule(spec.learning_rate, max(1, spec.steps), alpha=0.01))
+    optimizer = _optimizer(spec.steps, spec.learning_rate)
 
     def loss(decoder_params, decoder_stats, images, inputs):
         decoded, stats = model.decode(
@@ -136,6 +190,117 @@ def make_refit_step(
         return optax.apply_updates(decoder_params, updates), stats, opt_state, mse
 
     return optimizer, step
+
+
+def window_starts(count: int, window: int) -> list[int]:
+    """First frames of the windows that cover ``count`` frames: every ``window`` frames, the
+    last one ending at the end (overlapping its neighbour where ``window`` does not divide
+    ``count``); one window of all the frames where ``window >= count``."""
+    if window >= count:
+        return [0]
+    starts = list(range(0, count - window + 1, window))
+    if starts[-1] + window < count:
+        starts.append(count - window)
+    return starts
+
+
+def rigid_window_labels(
+    render: state_fit.Renderer,
+    encodings: np.ndarray,
+    frames: np.ndarray,
+    inertia_tensor: np.ndarray,
+    *,
+    window: int,
+    stride: int,
+    fit_steps: int,
+    frame_dt: float = 1.0,
+    solver: dynamics.SolverName = "rk4",
+    substeps: int = 1,
+    chunk: int = 32,
+    show_progress: bool = False,
+) -> tuple[np.ndarray, dict]:
+    """Rigid-body windows through the frames' pixels: one round's labels (module docstring).
+
+    Args:
+      render: rotations ``(n, 3, 3)`` to float frames ``(n, h, w, c)`` in [0, 1],
+        differentiable in forward mode.
+      encodings: ``(N, T, 3, 3)`` the frames' encoded rotations.
+      frames: ``(N, T, h, w, c)`` uint8 frames.
+      inertia_tensor: ``(3, 3)`` ``J`` of the rollouts.
+      window: frames a window (clipped to ``T``; at least `STATE_FRAMES`).
+      stride: every ``stride``-th frame of a window enters its fit.
+      fit_steps: Levenberg-Marquardt iterations a window.
+      frame_dt: time between frames.
+      solver: `so3jax.dynamics.rollout` solver.
+      substeps: RK4 steps a frame.
+      chunk: windows a jitted call.
+      show_progress: progress bar.
+
+    Returns:
+      ``(labels, figures)``: ``(N, T, 3, 3)`` float32 rotations of the fitted windows (a
+      frame in two windows takes the later's), and ``{"windows", "cost_before",
+      "cost_after"}``, the mean squared pixel error summed over a window's fitted frames
+      at its start and after its fit.
+    """
+    encodings = np.asarray(encodings, np.float32)
+    count, length = encodings.shape[:2]
+    if frames.shape[:2] != (count, length):
+        raise ValueError(f"encodings {encodings.shape} and frames {frames.shape} must share (N, T)")
+    window = min(window, length)
+    if window < STATE_FRAMES:
+        raise ValueError(f"the windows need at least {STATE_FRAMES} frames, got trajectories of {length}")
+    starts = window_starts(length, window)
+    inertia_tensor = jnp.asarray(inertia_tensor, jnp.float32)
+    inverse_inertia = jnp.linalg.inv(inertia_tensor)
+    symmetries = state_fit.inertia_symmetries(inertia_tensor)
+    middle = (window - STATE_FRAMES) // 2
+
+    def one(window_encodings, window_frames):
+        agreed = state_fit.agree_by_symmetries(window_encodings, symmetries).rotations
+        start = model.initial_state_from_encodings(
+            agreed[middle : middle + STATE_FRAMES], inertia_tensor, frame_dt,
+            solver=solver, substeps=substeps, frames_before=middle,
+        )  # fmt: skip
+        # Every stride-th frame: the same rollout, ``stride`` frames a step.
+        fit = state_fit.fit_initial_state(
+            render, window_frames.astype(jnp.float32)[::stride] / 255.0, start, inverse_inertia, frame_dt * stride,
+            steps=fit_steps, solver=solver, substeps=substeps * stride,
+        )  # fmt: skip
+        path = dynamics.rollout(
+            fit.state.q, fit.state.pi, inverse_inertia, frame_dt, window - 1, solver=solver, substeps=substeps
+        )
+        return so3.quaternion_to_rotation(path.q), fit.initial_cost, fit.cost
+
+    fit_chunk = jax.jit(jax.vmap(one))
+    pairs = [(n, begin) for n in range(count) for begin in starts]
+    labels = np.array(encodings)
+    before, after = [], []
+    progress = tqdm(total=len(pairs), desc="rigid-body windows", unit="window", disable=not show_progress)
+    for first in range(0, len(pairs), chunk):
+        block = pairs[first : first + chunk]
+        rotations, cost_before, cost_after = fit_chunk(
+            jnp.asarray(np.stack([encodings[n, b : b + window] for n, b in block])),
+            jnp.asarray(np.stack([frames[n, b : b + window] for n, b in block])),
+        )
+        for (n, b), path in zip(block, np.asarray(rotations), strict=True):
+            labels[n, b : b + window] = path
+        before.append(np.asarray(cost_before))
+        after.append(np.asarray(cost_after))
+        progress.update(len(block))
+    progress.close()
+    figures = {
+        "windows": len(pairs),
+        "cost_before": float(np.mean(np.concatenate(before))),
+        "cost_after": float(np.mean(np.concatenate(after))),
+    }
+    return labels.astype(np.float32), figures
+
+
+def _rigid_renderer(model_spec: model.ModelSpec, variables: model.Variables) -> state_fit.Renderer:
+    """The decoder in inference mode with XLA's own layers (the fast layers' custom VJPs have
+    no forward mode, which the window fits need), as `so3jax.evaluate`'s fit."""
+    plain = dataclasses.replace(model_spec, conv_impl="xla", pool_impl="xla", conv_chunk_size=0)
+    return lambda rotations: model.decode(plain, variables, rotations, train=False)[0]
 
 
 def _settings(spec: RefitSpec, start: str, train_images: np.ndarray) -> dict:
@@ -200,46 +365,95 @@ def refit_decoder(
             # A fresh start: nothing of an earlier refit may be resumed under the new settings.
             for stale in (_STATE, _DECODER, _REPORT):
                 (cache_dir / stale).unlink(missing_ok=True)
+            for stale in cache_dir.glob("rigid_*.npz"):
+                stale.unlink()
             atomic.write_with(encodings_path, lambda stream: np.savez(stream, rotations=rotations))
             atomic.write_text(cache_dir / _REPORT, json.dumps({"settings": settings}, indent=2) + "\n")
-    optimizer, step_fn = make_refit_step(spec, model_spec, variables, train_images[:, context:], rotations)
+    frames = train_images[:, context:]
     decoder_params, decoder_stats = variables["params"]["decoder"], variables["batch_stats"]["decoder"]
+    template_optimizer = _optimizer(1, 1.0)  # every phase's Adam state has this structure
     state = {
         "step": 0,
         "params": decoder_params,
         "batch_stats": decoder_stats,
-        "opt_state": optimizer.init(decoder_params),
+        "opt_state": template_optimizer.init(decoder_params),
     }
-    seconds_before = 0.0
+    seconds_before, rounds = 0.0, []
     state_path = cache_dir / _STATE
     if resumable and state_path.is_file():
         saved = flax.serialization.msgpack_restore(state_path.read_bytes())
         state = flax.serialization.from_state_dict(state, saved["state"])
         state["step"] = int(saved["state"]["step"])
         seconds_before = float(saved["seconds"])
-        log(f"decoder refit: resumed from step {state['step']} of {spec.steps}")
+        rounds = list(json.loads(saved.get("rounds", b"[]")))
+        log(f"decoder refit: resumed from step {state['step']} of {spec.total_steps}")
     losses = []
-    params, stats, opt_state = state["params"], state["batch_stats"], state["opt_state"]
-    progress = tqdm(
-        total=spec.steps, initial=state["step"], desc="decoder refit", unit="step", disable=not show_progress
-    )
-    for index in range(state["step"], spec.steps):
-        params, stats, opt_state, mse = step_fn(params, stats, opt_state, jax.random.fold_in(key, index))
-        if index >= spec.steps - 100 or index % 50 == 0:
-            losses.append((index, float(mse)))
-            progress.set_postfix(mse=f"{losses[-1][1]:.5f}")
-        done = index + 1
-        if write and (done % spec.checkpoint_every == 0 and done < spec.steps):
-            saved = {"step": done, "params": params, "batch_stats": stats, "opt_state": opt_state}
-            payload = {
-                "state": flax.serialization.to_state_dict(jax.device_get(saved)),
-                "seconds": seconds_before + time.perf_counter() - tick,
-            }
-            atomic.write_bytes(state_path, flax.serialization.msgpack_serialize(payload))
-        progress.update(1)
+    params, stats, opt_state, done = state["params"], state["batch_stats"], state["opt_state"], state["step"]
+    progress = tqdm(total=spec.total_steps, initial=done, desc="decoder refit", unit="step", disable=not show_progress)
+    # Phases: the refit at the encodings, then each rigid-body round at its labels.
+    phases = [(0, spec.steps, spec.learning_rate, None)] + [
+        (spec.steps + index * spec.rigid_steps, spec.rigid_steps, spec.rigid_learning_rate, index)
+        for index in range(spec.rigid_rounds)
+    ]
+    for begin, length, peak, round_index in phases:
+        if done >= begin + length:
+            continue
+        inputs = rotations
+        if round_index is not None:
+            labels_path = _rigid_labels_path(cache_dir, round_index)
+            if resumable and labels_path.is_file():  # made from the decoder at this round's first step
+                with np.load(labels_path) as stored:
+                    inputs = stored["rotations"]
+                    if len(rounds) <= round_index:
+                        rounds = [*rounds[:round_index], json.loads(str(stored["figures"]))]
+            else:
+                round_tick = time.perf_counter()
+                current = _with_decoder(variables, jax.device_get(params), jax.device_get(stats))
+                inputs, round_figures = rigid_window_labels(
+                    _rigid_renderer(model_spec, current), rotations, frames,
+                    np.asarray(inertia.spd_from_params(variables["params"]["inertia"])),
+                    window=spec.rigid_window, stride=spec.rigid_stride, fit_steps=spec.rigid_fit_steps,
+                    frame_dt=model_spec.frame_dt, solver=model_spec.solver, substeps=model_spec.rk4_substeps,
+                    show_progress=show_progress,
+                )  # fmt: skip
+                round_figures["fit_seconds"] = round(time.perf_counter() - round_tick, 1)
+                rounds = [*rounds[:round_index], round_figures]
+                if write:
+                    text = np.asarray(json.dumps(round_figures))
+                    atomic.write_with(
+                        labels_path,
+                        lambda stream, labels=inputs, text=text: np.savez(stream, rotations=labels, figures=text),
+                    )
+                log(
+                    f"decoder refit: rigid-body round {round_index + 1} of {spec.rigid_rounds}: "
+                    f"{round_figures['windows']} windows fitted in {round_figures['fit_seconds']:.0f} s, pixel cost "
+                    f"{round_figures['cost_before']:.2f} -> {round_figures['cost_after']:.2f}"
+                )
+        phase = dataclasses.replace(spec, steps=length, learning_rate=peak)
+        optimizer, step_fn = make_refit_step(phase, model_spec, variables, frames, inputs)
+        if done == begin:
+            opt_state = optimizer.init(params)
+        for index in range(done, begin + length):
+            params, stats, opt_state, mse = step_fn(params, stats, opt_state, jax.random.fold_in(key, index))
+            if index >= begin + length - 100 or index % 50 == 0:
+                losses.append((index, float(mse)))
+                progress.set_postfix(mse=f"{losses[-1][1]:.5f}")
+            done = index + 1
+            if write and (done % spec.checkpoint_every == 0 and done < spec.total_steps):
+                saved = {"step": done, "params": params, "batch_stats": stats, "opt_state": opt_state}
+                payload = {
+                    "state": flax.serialization.to_state_dict(jax.device_get(saved)),
+                    "seconds": seconds_before + time.perf_counter() - tick,
+                    "rounds": json.dumps(rounds).encode(),
+                }
+                atomic.write_bytes(state_path, flax.serialization.msgpack_serialize(payload))
+            progress.update(1)
+        if round_index is not None:
+            tail = [value for step, value in losses if step >= begin + length - 100 and step < begin + length]
+            rounds[round_index]["mse"] = float(np.mean(tail)) if tail else None
     progress.close()
     refitted = _with_decoder(variables, jax.device_get(params), jax.device_get(stats))
-    tail = [value for step, value in losses if step >= spec.steps - 100]
+    tail = [value for step, value in losses if step >= spec.total_steps - 100]
     figures = {
         "steps": spec.steps,
         "seconds": round(seconds_before + time.perf_counter() - tick, 1),
@@ -247,6 +461,8 @@ def refit_decoder(
         "start": settings["start"],
         "decoder": fingerprint(refitted),
     }
+    if spec.rigid_rounds:
+        figures[_ROUNDS] = rounds
     if write:
         decoder = {"params": refitted["params"]["decoder"], "batch_stats": refitted["batch_stats"]["decoder"]}
         atomic.write_bytes(
@@ -254,7 +470,9 @@ def refit_decoder(
         )
         atomic.write_text(cache_dir / _REPORT, json.dumps({**figures, "settings": settings}, indent=2) + "\n")
         state_path.unlink(missing_ok=True)
-    log(f"decoder refit: {spec.steps} steps in {figures['seconds']:.0f} s, MSE {figures['mse']}")
+        for index in range(spec.rigid_rounds):
+            _rigid_labels_path(cache_dir, index).unlink(missing_ok=True)
+    log(f"decoder refit: {spec.total_steps} steps in {figures['seconds']:.0f} s, MSE {figures['mse']}")
     return refitted, figures
 
 
@@ -289,4 +507,6 @@ def apply(cache_dir: pathlib.Path, variables: model.Variables) -> tuple[model.Va
 def finished_report(cache_dir: pathlib.Path) -> dict | None:
     """A finished refit's figures (`refit_decoder`'s report), or None."""
     report = _read_report(pathlib.Path(cache_dir))
-    return {name: report[name] for name in _FIGURES} if "decoder" in report else None
+    if "decoder" not in report:
+        return None
+    return {name: report[name] for name in _FIGURES + (_ROUNDS,) if name in report}

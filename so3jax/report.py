@@ -459,7 +459,7 @@ def _axis_overlays(dataset, encoded, aligned_true, latent, image_size: int):
 PAPER_LATENT_WEIGHTS = {"latent_rotation": 1.0, "latent_momentum": 1.0, "energy": 0.1}
 
 
-def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
+def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0, refit_rounds: int = 0) -> str:
     """A table row's name: the dynamics, the ablation, the departures from the paper, the leak.
 
     The departures named: a decoder other than the mirror, Fourier features of the
@@ -471,6 +471,7 @@ def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
       spec: the run's model spec.
       config: the run's config.
       refit_steps: the steps of the decoder refit applied to the evaluated variables (0: none).
+      refit_rounds: its rigid-body rounds (`so3jax.decoder_refit`).
 
     Returns:
       The label.
@@ -502,8 +503,11 @@ def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0) -> str:
         variants.append("encodings turned by J's symmetries to agree")
     if spec.initial_state_consensus_angle:
         variants.append(f"encodings {spec.initial_state_consensus_angle:g} rad off the window's consensus replaced")
-    if refit_steps > 0:
-        variants.append(f"decoder refit {refit_steps} steps")
+    if refit_steps > 0 or refit_rounds > 0:
+        refit = f"decoder refit {refit_steps} steps"
+        if refit_rounds:
+            refit += f" and {refit_rounds} rigid-body round{'s' if refit_rounds != 1 else ''}"
+        variants.append(refit)
     if config.recipe.get("seq_len_curriculum", ""):
         variants.append(f"window curriculum {config.recipe.seq_len_curriculum}")
     if variants:
@@ -609,7 +613,12 @@ def evaluate_workdir(
     dynamics_params = variables["params"][model.DYNAMICS_PARAMS[spec.dynamics]]
     report = {
         "method": {
-            "label": method_label(spec, config, refit_steps=0 if refit is None else int(refit["steps"])),
+            "label": method_label(
+                spec,
+                config,
+                refit_steps=0 if refit is None else int(refit["steps"]),
+                refit_rounds=0 if refit is None else len(refit.get("rigid_rounds", [])),
+            ),
             "dynamics": spec.dynamics,
             "without_dynamics_loss": float(config.loss_weights.dyn) == 0.0,
             "leaky_decoder": spec.unpool_with_ground_truth_indices,
@@ -634,7 +643,9 @@ def evaluate_workdir(
         "splits": {name: int(len(index)) for name, index in splits.items()},
         "checkpoint": {"which": checkpoint, "step": step},
         # The decoder refitted alone after the fine-tuning (so3jax.decoder_refit), if applied.
-        "decoder_refit": None if refit is None else {name: refit[name] for name in ("steps", "seconds", "mse")},
+        "decoder_refit": None
+        if refit is None
+        else {name: refit[name] for name in ("steps", "seconds", "mse", "rigid_rounds") if name in refit},
         "budget": {
             "train_steps": step,
             "batch_size": int(config.training.batch_size),

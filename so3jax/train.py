@@ -267,22 +267,30 @@ def decoder_refit_spec_from_config(config: ml_collections.ConfigDict) -> decoder
     if fields is None:
         return None
     values = {}
+    defaults = decoder_refit.RefitSpec()
     for field, name, minimum in (
         ("steps", "steps", 0),
         ("batch_size", "batch", 1),
         ("checkpoint_every", "checkpoint_every", 1),
+        ("rigid_rounds", "rigid_rounds", 0),
+        ("rigid_steps", "rigid_steps", 1),
+        ("rigid_window", "rigid_window", decoder_refit.STATE_FRAMES),
+        ("rigid_stride", "rigid_stride", 1),
+        ("rigid_fit_steps", "rigid_fit_steps", 0),
     ):
-        value = fields[field]
+        value = fields.get(field, getattr(defaults, name))
         if not (isinstance(value, int) and not isinstance(value, bool) and value >= minimum):
-            kind = "a non-negative" if minimum == 0 else "a positive"
-            raise ValueError(f"config.decoder_refit.{field} must be {kind} integer, got {value!r}")
+            kind = {0: "a non-negative integer", 1: "a positive integer"}.get(minimum, f"an integer >= {minimum}")
+            raise ValueError(f"config.decoder_refit.{field} must be {kind}, got {value!r}")
         values[name] = value
-    rate = fields.learning_rate
-    if not (isinstance(rate, int | float) and math.isfinite(rate) and rate > 0):
-        raise ValueError(f"config.decoder_refit.learning_rate must be finite and positive, got {rate!r}")
-    if values["steps"] == 0:
+    for field in ("learning_rate", "rigid_learning_rate"):
+        rate = fields.get(field, getattr(defaults, field))
+        if not (isinstance(rate, int | float) and not isinstance(rate, bool) and math.isfinite(rate) and rate > 0):
+            raise ValueError(f"config.decoder_refit.{field} must be finite and positive, got {rate!r}")
+        values[field] = float(rate)
+    if values["steps"] == 0 and values["rigid_rounds"] == 0:
         return None
-    return decoder_refit.RefitSpec(learning_rate=float(rate), **values)
+    return decoder_refit.RefitSpec(**values)
 
 
 def recipe_from_config(config: ml_collections.ConfigDict, total_steps: int) -> train_step.Recipe:

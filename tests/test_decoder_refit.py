@@ -1,7 +1,9 @@
 """so3jax.decoder_refit: Adam on the decoder's MSE at the encoder's rotations, its resume, and its use by a run."""
 
+import dataclasses
 import json
 
+import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 from experiments.configs import test as test_config
-from so3jax import atomic, data, decoder_refit, model, pose_init, report, train
+from so3jax import atomic, data, decoder_refit, inertia, model, pose_init, report, train
 
 
 @pytest.fixture(scope="module")
@@ -126,6 +128,65 @@ def test_a_refit_lowers_the_floor_moves_the_decoder_alone_and_resumes_to_the_sam
     )
 
 
+def test_rigid_body_rounds_train_on_windows_fitted_through_the_refit_s_decoder_and_resume(start, tmp_path, monkeypatch):
+    spec, variables, frames = start
+    refit = decoder_refit.RefitSpec(
+        steps=2, batch=4, learning_rate=3e-3, checkpoint_every=2,
+        rigid_rounds=1, rigid_steps=4, rigid_window=5, rigid_stride=2, rigid_fit_steps=1,
+    )  # fmt: skip
+    key = jax.random.key(2)
+    straight, figures = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=key, cache_dir=tmp_path / "straight", show_progress=False
+    )
+    (round_figures,) = figures["rigid_rounds"]
+    assert round_figures["windows"] == 3 * 2 and np.isfinite(round_figures["mse"])  # windows at frames 0 and 1
+    assert not list((tmp_path / "straight").glob("rigid_*.npz"))  # a finished refit keeps its result only
+
+    # Killed in the round, after its labels and the step-4 save: the rerun resumes there.
+    real_write = atomic.write_bytes
+
+    def write_then_die(path, payload):
+        real_write(path, payload)
+        if path.name == "state.msgpack" and "step" in str(flax.serialization.msgpack_restore(payload)["state"]):
+            if int(flax.serialization.msgpack_restore(payload)["state"]["step"]) == 4:
+                raise KeyboardInterrupt
+
+    monkeypatch.setattr(decoder_refit.atomic, "write_bytes", write_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        decoder_refit.refit_decoder(
+            refit, spec, variables, frames, key=key, cache_dir=tmp_path / "killed", show_progress=False
+        )
+    monkeypatch.setattr(decoder_refit.atomic, "write_bytes", real_write)
+    # The round's labels are the windows fitted through the decoder of the refit's 2 steps.
+    base, _ = decoder_refit.refit_decoder(
+        dataclasses.replace(refit, rigid_rounds=0), spec, variables, frames, key=key,
+        cache_dir=tmp_path / "base", show_progress=False,
+    )  # fmt: skip
+    encoded = pose_init.encode_trajectories(spec, variables, frames)
+    expected, _ = decoder_refit.rigid_window_labels(
+        decoder_refit._rigid_renderer(spec, base), encoded, frames,
+        np.asarray(inertia.spd_from_params(variables["params"]["inertia"])),
+        window=5, stride=2, fit_steps=1, frame_dt=spec.frame_dt, solver=spec.solver, substeps=spec.rk4_substeps,
+    )  # fmt: skip
+    with np.load(tmp_path / "killed" / "rigid_0.npz") as stored:
+        np.testing.assert_allclose(stored["rotations"], expected, atol=1e-5)
+        assert not np.allclose(stored["rotations"], encoded, atol=1e-3)
+    lines = []
+    resumed, resumed_figures = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=key, cache_dir=tmp_path / "killed", show_progress=False, log=lines.append
+    )
+    assert "decoder refit: resumed from step 4 of 6" in lines
+    assert not any("rigid-body round" in line for line in lines)  # the labels were read back, not refitted
+    assert _leaves_equal(resumed, straight)
+    assert resumed_figures["rigid_rounds"][0]["windows"] == 6
+    config = test_config.get_config()
+    with config.unlocked():
+        config.decoder_refit.rigid_rounds = 1
+    assert report.method_label(spec, config, refit_steps=2, refit_rounds=1).endswith(
+        "(decoder refit 2 steps and 1 rigid-body round)"
+    )
+
+
 def test_the_fingerprint_follows_the_values_not_the_dict_order():
     a = {"x": np.arange(3, dtype=np.float32), "y": {"z": np.ones((2, 2), np.float32)}}
     b = {"y": {"z": np.ones((2, 2), np.float32)}, "x": np.arange(3, dtype=np.float32)}
@@ -165,6 +226,11 @@ def test_a_run_refits_its_decoder_and_evaluation_restores_it(tiny_dataset, tmp_p
         ("batch_size", 0, "config.decoder_refit.batch_size must be a positive integer, got 0"),
         ("checkpoint_every", 0, "config.decoder_refit.checkpoint_every must be a positive integer, got 0"),
         ("learning_rate", float("nan"), "config.decoder_refit.learning_rate must be finite and positive, got nan"),
+        ("rigid_rounds", -1, "config.decoder_refit.rigid_rounds must be a non-negative integer, got -1"),
+        ("rigid_steps", 0, "config.decoder_refit.rigid_steps must be a positive integer, got 0"),
+        ("rigid_window", 4, "config.decoder_refit.rigid_window must be an integer >= 5, got 4"),
+        ("rigid_stride", 0, "config.decoder_refit.rigid_stride must be a positive integer, got 0"),
+        ("rigid_learning_rate", 0.0, "config.decoder_refit.rigid_learning_rate must be finite and positive, got 0.0"),
     ],
 )
 def test_bad_refit_settings_are_named_before_work_starts(field, value, message):

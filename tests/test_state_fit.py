@@ -281,3 +281,36 @@ def test_the_symmetry_check_s_rules_are_named():
         model.ModelSpec(initial_state_symmetry_check=1)
     with pytest.raises(ValueError, match="initial_state_symmetry_check=True needs dynamics='lie_poisson'"):
         model.ModelSpec(dynamics="neural_ode", initial_state_symmetry_check=True)
+
+
+def test_rigid_body_windows_through_the_pixels_recover_an_euler_top_from_noisy_encodings():
+    # Two trajectories of 13 frames from scipy's float64 solution, cut into windows of 6
+    # (starts 0, 6 and 7: the last ends at the end); encodings 0.05 rad off the truth.
+    from so3jax import decoder_refit
+
+    assert decoder_refit.window_starts(13, 6) == [0, 6, 7]
+    assert decoder_refit.window_starts(12, 6) == [0, 6] and decoder_refit.window_starts(4, 6) == [0]
+    rng = np.random.default_rng(5)
+    truth = []
+    for seed, pi0 in ((8, [0.02, -0.03, 0.05]), (9, [-0.04, 0.01, 0.03])):
+        q0 = ScipyRotation.random(random_state=seed).as_quat(scalar_first=True)
+        truth.append(reference_solution(q0, np.asarray(pi0), INVERSE_INERTIA, np.arange(13.0))[0])
+    truth = np.asarray(truth)
+    noise = ScipyRotation.from_rotvec(rng.normal(size=(26, 3)) * 0.05 / np.sqrt(3)).as_matrix().reshape(2, 13, 3, 3)
+    encodings = truth @ noise
+    peak = float(jnp.max(render(jnp.asarray(truth.reshape(-1, 3, 3)))))
+    frames = np.round(np.asarray(render(jnp.asarray(truth.reshape(-1, 3, 3)))) / peak * 255).astype(np.uint8)
+
+    def scaled(rotations):
+        return render(rotations) / peak
+
+    labels, figures = decoder_refit.rigid_window_labels(
+        scaled, encodings, frames.reshape(2, 13, 16, 16, 3), np.linalg.inv(INVERSE_INERTIA),
+        window=6, stride=2, fit_steps=4, substeps=8, chunk=4,
+    )  # fmt: skip
+    error = np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(labels, -1, -2) @ truth)))
+    before = np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(encodings, -1, -2) @ truth)))
+    assert figures["windows"] == 6 and figures["cost_after"] < figures["cost_before"]
+    assert before.mean() > 0.03 and error.max() < 3e-3  # the 8-bit frames limit it, not the fit
+    # Each label window is one rigid-body path: its increments obey the same J as the truth's.
+    np.testing.assert_allclose(labels[:, 7:], truth[:, 7:], atol=1e-2)

@@ -175,6 +175,14 @@ def get_config() -> ml_collections.ConfigDict:
     config.decoder_refit.batch_size = 64
     config.decoder_refit.learning_rate = 3e-4  # peak of a cosine decay to 1 % over the steps
     config.decoder_refit.checkpoint_every = 500
+    # Then rounds of rigid-body windows fitted to the training frames' pixels through the
+    # decoder, and the decoder trained at their rotations (so3jax/decoder_refit.py). 0: none.
+    config.decoder_refit.rigid_rounds = 0
+    config.decoder_refit.rigid_steps = 4000  # Adam steps a round
+    config.decoder_refit.rigid_learning_rate = 1e-3  # a round's peak, cosine decay to 1 %
+    config.decoder_refit.rigid_window = 24  # frames a window
+    config.decoder_refit.rigid_stride = 3  # every third frame of a window enters its fit
+    config.decoder_refit.rigid_fit_steps = 3  # Levenberg-Marquardt iterations a window
 
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3
