@@ -15,6 +15,8 @@ The learned ``J`` is scaled to the true trace (its scale is not identifiable) an
 into the true body frame with the alignment's ``B``.
 """
 
+import dataclasses
+import functools
 import json
 import logging
 import pathlib
@@ -31,11 +33,15 @@ from so3jax import (
     baselines,
     data,
     decoder_refit,
+    dynamics,
     evaluate,
     figures,
+    inertia,
     model,
     networks,
+    so3,
     splats,
+    state_fit,
     train,
     train_step,
     windows,
@@ -346,6 +352,89 @@ def decoder_at_aligned_truth(spec, variables, dataset, index, pose: dict, protoc
     )
     summary = evaluate.summarise(errors)
     return {name: summary[name] for name in ("mean", "std", "per_step_mean")}
+
+
+ORACLE_ROWS = ("truth, learned J", "truth, true J", "truth fitted, learned J", "truth fitted, true J")
+
+
+def rollouts_from_aligned_truth(
+    spec, variables, dataset, index, pose: dict, protocol, *, fit_steps: int, chunk: int = 25
+) -> dict:
+    """The scored frames rolled out from the aligned true state: what the state, ``J`` and the fit each cost.
+
+    A trajectory's state is taken from the aligned true rotations ``C R_true B^T`` of its
+    conditioning frames (`so3jax.model.initial_state_from_encodings` over all of them, as
+    if they were its encodings) and rolled out over the scored frames, then decoded:
+    ``"truth, learned J"`` with the model's ``J``, ``"truth, true J"`` with the dataset's
+    in the latent's body frame (``B J_true B^T``, scaled to the learned trace, which the
+    rotations do not see); the two ``"fitted"`` rows first refine that state against the
+    conditioning frames' pixels (``fit_steps`` iterations of `so3jax.state_fit`, as the
+    evaluation does from the encodings). With the true state and ``J`` the rollout is the
+    truth and its error the decoder's own; what the fit adds from there is the decoder's
+    pose bias: the pixels drawn best at poses off the truth.
+
+    Args:
+      spec, variables: the model (not the leaky decoder).
+      dataset: the whole dataset.
+      index: the trajectories.
+      pose: their split's ``latent["alignment"]`` (``world_rotation`` and ``body_rotation``).
+      protocol: the evaluation protocol.
+      fit_steps: iterations of the fitted rows.
+      chunk: trajectories a jitted call.
+
+    Returns:
+      row (`ORACLE_ROWS`) -> ``{"mean", "per_step_mean", "angle_rad_per_step_mean"}``, the
+      pixel MSE x1e3 as the tables and the angle of the rollout to the aligned truth.
+    """
+    world, body = np.asarray(pose["world_rotation"]), np.asarray(pose["body_rotation"])
+    first, count = protocol.first_scored_frame, protocol.num_frames
+    begin = first - evaluate.conditioning_frames(spec)
+    true = np.asarray(dataset.rotations[index][:, begin:count], np.float64)
+    aligned = np.einsum("ij,ntjk,lk->ntil", world, true, body).astype(np.float32)
+    learned = np.asarray(inertia.spd_from_params(variables["params"]["inertia"]), np.float64)
+    true_inertia = body @ np.linalg.inv(dataset.inverse_inertia) @ body.T
+    true_inertia *= np.trace(learned) / np.trace(true_inertia)
+    plain = dataclasses.replace(spec, conv_impl="xla", pool_impl="xla", conv_chunk_size=0)
+
+    def one(path, frames, inertia_tensor, steps):
+        inverse = jnp.linalg.inv(inertia_tensor)
+        start = model.initial_state_from_encodings(
+            path[: first - begin], inertia_tensor, spec.frame_dt, solver=spec.solver, substeps=spec.rk4_substeps
+        )
+        if steps:
+            start = state_fit.fit_initial_state(
+                lambda rotations: model.decode(plain, variables, rotations, train=False)[0],
+                frames[: first - begin], start, inverse, spec.frame_dt,
+                steps=steps, solver=spec.solver, substeps=spec.rk4_substeps,
+            ).state  # fmt: skip
+        states = dynamics.rollout(
+            start.q, start.pi, inverse, spec.frame_dt, count - 1 - begin, solver=spec.solver, substeps=spec.rk4_substeps
+        )
+        predicted = so3.quaternion_to_rotation(states.q[first - begin :])
+        decoded, _ = model.decode(spec, variables, predicted, train=False)
+        angle = so3.rotation_angle(jnp.swapaxes(predicted, -1, -2) @ path[first - begin :])
+        return jnp.mean((decoded - frames[first - begin :]) ** 2, axis=(1, 2, 3)), angle
+
+    rows = {}
+    for name, inertia_tensor, steps in zip(
+        ORACLE_ROWS, (learned, true_inertia) * 2, (0, 0, fit_steps, fit_steps), strict=True
+    ):
+        batched = jax.jit(
+            jax.vmap(functools.partial(one, inertia_tensor=jnp.asarray(inertia_tensor, jnp.float32), steps=steps))
+        )
+        errors, angles = [], []
+        for start in range(0, len(index), chunk):
+            frames = np.asarray(dataset.images[index[start : start + chunk]][:, begin:count], np.float32) / 255.0
+            error, angle = batched(jnp.asarray(aligned[start : start + chunk]), jnp.asarray(frames))
+            errors.append(np.asarray(error, np.float64))
+            angles.append(np.asarray(angle, np.float64))
+        errors, angles = np.concatenate(errors) * evaluate.MSE_SCALE, np.concatenate(angles)
+        rows[name] = {
+            "mean": float(errors.mean()),
+            "per_step_mean": errors.mean(0).tolist(),
+            "angle_rad_per_step_mean": angles.mean(0).tolist(),
+        }
+    return rows
 
 
 def _figures(

@@ -16,7 +16,7 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation as ScipyRotation
 
-from so3jax import evaluate, model, report
+from so3jax import data, evaluate, model, report, train, windows
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PROTOCOL = evaluate.Protocol(first_scored_frame=9, horizon=4)
@@ -562,3 +562,32 @@ def test_within_beyond_weights_the_bins_past_the_angle_by_their_frames():
     assert table.within_beyond(bins, 20.0) == pytest.approx((0.3 * 0.9 + 0.4 * 1.0) / 0.7)
     assert table.within_beyond(bins, 0.0) == pytest.approx(0.1 * 0.0 + 0.2 * 0.5 + 0.3 * 0.9 + 0.4)
     assert table.within_beyond(None, 20.0) is None  # an eval.json from before the bins
+
+
+def test_the_rollout_from_the_aligned_true_state_with_the_true_j_is_the_aligned_truth(evaluated_workdir):
+    # The two-sided alignment maps the true path into the latent (C R B^T) and Euler's
+    # equations with it (J -> B J B^T), whatever the untrained model's C, B and J: so the
+    # true-J row retraces the truth and decodes as the decoder at the aligned truth does.
+    workdir, _ = evaluated_workdir
+    result = json.loads((workdir / "eval.json").read_text())
+    config = report.load_config(workdir)
+    dataset = data.load_dataset(config.dataset.path)
+    spec = train.model_spec_from_config(config, dataset)
+    protocol = evaluate.Protocol(int(config.eval.first_scored_frame), int(config.eval.horizon))
+    variables, _, _ = report.restore_variables(spec, config, workdir, "latest")
+    index = windows.split_trajectories(
+        dataset.images.shape[0], test_fraction=config.dataset.test_fraction,
+        val_fraction=config.dataset.val_fraction, seed=config.seed,
+    )["test"]  # fmt: skip
+    rows = report.rollouts_from_aligned_truth(
+        spec, variables, dataset, index, result["latent"]["alignment"], protocol, fit_steps=1
+    )
+    assert tuple(rows) == report.ORACLE_ROWS
+    # The paper's two-frame state takes the rate at the interval's middle: ~2e-3 rad at step 3.
+    true_j, learned_j = (
+        rows["truth, true J"]["angle_rad_per_step_mean"],
+        rows["truth, learned J"]["angle_rad_per_step_mean"],
+    )
+    assert max(true_j) < 4e-3 and learned_j[-1] > 2 * true_j[-1]  # the untrained J turns the path away
+    at_truth = result["latent"]["alignment"]["decoder_at_aligned_truth"]["mean"]
+    assert rows["truth, true J"]["mean"] == pytest.approx(at_truth, rel=0.02)
