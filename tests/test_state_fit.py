@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
-from so3jax import dynamics, evaluate, model, so3, state_fit
+from so3jax import decoder_refit, dynamics, evaluate, model, so3, state_fit
 from tests.test_dynamics import reference_solution
 
 POINTS = np.array([[0.6, 0.0, 0.0], [0.0, 0.4, 0.0], [0.0, 0.0, 0.25], [-0.3, -0.2, 0.1]])
@@ -286,8 +286,6 @@ def test_the_symmetry_check_s_rules_are_named():
 def test_rigid_body_windows_through_the_pixels_recover_an_euler_top_from_noisy_encodings():
     # Two trajectories of 13 frames from scipy's float64 solution, cut into windows of 6
     # (starts 0, 6 and 7: the last ends at the end); encodings 0.05 rad off the truth.
-    from so3jax import decoder_refit
-
     assert decoder_refit.window_starts(13, 6) == [0, 6, 7]
     assert decoder_refit.window_starts(12, 6) == [0, 6] and decoder_refit.window_starts(4, 6) == [0]
     rng = np.random.default_rng(5)
