@@ -13,8 +13,7 @@ frame with the four before it) onto the poses and trains the paper's decoder fro
 then regresses the encoder alone for as many steps again; then the encoder relabels every
 trajectory (a rigid-body rollout fitted through its own encodings) and regresses alone
 onto those labels; J starts from the fit; then it fine-tunes the model with the paper's
-losses, and refits the decoder alone at the encoder's rotations, then at rigid-body windows
-fitted to the pixels through it. Time is measured in frames
+losses, and refits the decoder alone at the encoder's rotations. Time is measured in frames
 (so3jax.model), so J's scale, which images cannot fix, is set to unit trace. Figures and
 times on 2 CPU cores: README.md, "Results".
 """
@@ -83,16 +82,12 @@ def get_config(preset: str = "uniform_prism"):
     # and 4.90 at 3e-4, 1e-3, 2e-3, 4e-3 and 8e-3, floor 5.44, 4.98, 4.72, 4.45 and 4.56; the
     # same time a step; BUILD_NOTES.md, "The refit's step size").
     config.decoder_refit.learning_rate = 4e-3
-    # Then one rigid-body round: every training trajectory's windows of 24 frames fitted to
-    # the pixels of every fourth frame through the refitted decoder, and the decoder 4000
-    # steps at their rotations, so that it draws a view at the pose the dynamics say, not
-    # where the encoder's systematic errors put it. Chosen on validation (uniform prism,
-    # uniform cube, nu cube, nu prism: 30-step MSE 5.59 -> 5.07, 6.62 -> 5.92, 4.60 -> 4.29,
-    # 5.69 -> 5.13, the floor lower on all four; BUILD_NOTES.md, "The decoder's pose bias,
-    # and a rigid-body round").
-    config.decoder_refit.rigid_rounds = 1
-    config.decoder_refit.rigid_steps = 4000
-    config.decoder_refit.rigid_stride = 4
+    # No rigid-body round (config.decoder_refit.rigid_rounds, so3jax/decoder_refit.py): on
+    # validation it lowers the 30-step MSE on all four presets (5.59 -> 5.07, 6.62 -> 5.92,
+    # 4.60 -> 4.29, 5.69 -> 5.13), but on the untuned custom box, which turns up to 0.45 rad a
+    # frame, its windows' fits fail and the decoder is ruined; BUILD_NOTES.md, "The decoder's
+    # pose bias, and a rigid-body round". With it: --config.decoder_refit.rigid_rounds=1
+    # --config.decoder_refit.rigid_stride=4.
     # The decoder's two hidden layers widened from the paper's 84 and 120 to 256 and 512 (the
     # decoder still sees the rotation alone). Chosen on validation (uniform prism, one command
     # from a clean workdir each: floor 3.74 against 4.42, 30-step MSE 7.64 against 8.43, the
