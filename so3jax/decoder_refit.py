@@ -21,10 +21,11 @@ checkpoint it started from, and onto no other.
 
 **Rigid-body rounds.** A decoder fitted at the encoder's rotations learns the encoder's
 systematic errors with the frames: where the encoder reads a view ``b`` radians off, the
-decoder draws that view at the rotation ``b`` off. Measured on the uniform prism, the fit
-of the evaluation's state to nine frames' pixels (`so3jax.state_fit`), started from the
-aligned true state, moves 0.054 rad away from it, and the 30-step error from that state
-rises from 2.95 to 5.52 (x1e-3). So ``rigid_rounds`` rounds follow the refit. Each cuts
+decoder draws that view at the rotation ``b`` off. Measured on the uniform prism's
+validation split (``experiments.state_oracle``), the fit of the evaluation's state to nine
+frames' pixels (`so3jax.state_fit`), started from the aligned true state, moves 0.060 rad
+away from it, and the 30-step error from that state rises from 2.94 to 5.59 (x1e-3). So
+``rigid_rounds`` rounds can follow the refit. Each cuts
 every training trajectory into windows of ``rigid_window`` frames (the last one ending at
 the trajectory's end, overlapping its neighbour), takes each window's state from the five
 encodings at its middle (`so3jax.state_fit.agree_by_symmetries`, then
@@ -53,7 +54,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from so3jax import atomic, dynamics, inertia, model, pose_init, so3, state_fit
+from so3jax import atomic, dynamics, evaluate, inertia, model, pose_init, so3, state_fit
 
 REFIT_DIR = "decoder_refit"
 _ENCODINGS, _STATE, _DECODER, _REPORT = "encodings.npz", "state.msgpack", "decoder.msgpack", "report.json"
@@ -296,13 +297,6 @@ def rigid_window_labels(
     return labels.astype(np.float32), figures
 
 
-def _rigid_renderer(model_spec: model.ModelSpec, variables: model.Variables) -> state_fit.Renderer:
-    """The decoder in inference mode with XLA's own layers (the fast layers' custom VJPs have
-    no forward mode, which the window fits need), as `so3jax.evaluate`'s fit."""
-    plain = dataclasses.replace(model_spec, conv_impl="xla", pool_impl="xla", conv_chunk_size=0)
-    return lambda rotations: model.decode(plain, variables, rotations, train=False)[0]
-
-
 def _settings(spec: RefitSpec, start: str, train_images: np.ndarray) -> dict:
     return {**dataclasses.asdict(spec), "start": start, "train_shape": list(train_images.shape)}
 
@@ -410,7 +404,7 @@ def refit_decoder(
                 round_tick = time.perf_counter()
                 current = _with_decoder(variables, jax.device_get(params), jax.device_get(stats))
                 inputs, round_figures = rigid_window_labels(
-                    _rigid_renderer(model_spec, current), rotations, frames,
+                    evaluate.forward_mode_renderer(model_spec, current), rotations, frames,
                     np.asarray(inertia.spd_from_params(variables["params"]["inertia"])),
                     window=spec.rigid_window, stride=spec.rigid_stride, fit_steps=spec.rigid_fit_steps,
                     frame_dt=model_spec.frame_dt, solver=model_spec.solver, substeps=model_spec.rk4_substeps,

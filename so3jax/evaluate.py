@@ -188,16 +188,21 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
     )
 
 
-def _fit_to_conditioning_frames(spec, variables, frames, start, inverse_inertia):
-    """``start``, the state at the first of the conditioning ``frames``, fitted to the
-    pixels of all of them (`so3jax.state_fit`).
+def forward_mode_renderer(spec: model.ModelSpec, variables) -> state_fit.Renderer:
+    """The decoder in inference mode as a `so3jax.state_fit.Renderer`, rotations to frames.
 
-    The decoder renders with XLA's own layers (the same mathematics as the fast layers,
-    whose custom VJPs have no forward mode).
+    It renders with XLA's own layers (the same mathematics as the fast layers, whose
+    custom VJPs have no forward mode, which the pixel fits' Jacobians need).
     """
     plain = dataclasses.replace(spec, conv_impl="xla", pool_impl="xla", conv_chunk_size=0)
+    return lambda rotations: model.decode(plain, variables, rotations, train=False)[0]
+
+
+def _fit_to_conditioning_frames(spec, variables, frames, start, inverse_inertia):
+    """``start``, the state at the first of the conditioning ``frames``, fitted to the
+    pixels of all of them (`so3jax.state_fit`) through `forward_mode_renderer`."""
     fit = state_fit.fit_initial_state(
-        lambda rotations: model.decode(plain, variables, rotations, train=False)[0],
+        forward_mode_renderer(spec, variables),
         frames, start, inverse_inertia, spec.frame_dt,
         steps=spec.initial_state_fit_steps, solver=spec.solver, substeps=spec.rk4_substeps,
     )  # fmt: skip

@@ -15,7 +15,6 @@ The learned ``J`` is scaled to the true trace (its scale is not identifiable) an
 into the true body frame with the alignment's ``B``.
 """
 
-import dataclasses
 import functools
 import json
 import logging
@@ -394,7 +393,7 @@ def rollouts_from_aligned_truth(
     learned = np.asarray(inertia.spd_from_params(variables["params"]["inertia"]), np.float64)
     true_inertia = body @ np.linalg.inv(dataset.inverse_inertia) @ body.T
     true_inertia *= np.trace(learned) / np.trace(true_inertia)
-    plain = dataclasses.replace(spec, conv_impl="xla", pool_impl="xla", conv_chunk_size=0)
+    render = evaluate.forward_mode_renderer(spec, variables)
 
     def one(path, frames, inertia_tensor, steps):
         inverse = jnp.linalg.inv(inertia_tensor)
@@ -403,8 +402,7 @@ def rollouts_from_aligned_truth(
         )
         if steps:
             start = state_fit.fit_initial_state(
-                lambda rotations: model.decode(plain, variables, rotations, train=False)[0],
-                frames[: first - begin], start, inverse, spec.frame_dt,
+                render, frames[: first - begin], start, inverse, spec.frame_dt,
                 steps=steps, solver=spec.solver, substeps=spec.rk4_substeps,
             ).state  # fmt: skip
         states = dynamics.rollout(

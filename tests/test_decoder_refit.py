@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 from experiments.configs import test as test_config
-from so3jax import atomic, data, decoder_refit, inertia, model, pose_init, report, train
+from so3jax import atomic, data, decoder_refit, evaluate, inertia, model, pose_init, report, train
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +164,7 @@ def test_rigid_body_rounds_train_on_windows_fitted_through_the_refit_s_decoder_a
     )  # fmt: skip
     encoded = pose_init.encode_trajectories(spec, variables, frames)
     expected, _ = decoder_refit.rigid_window_labels(
-        decoder_refit._rigid_renderer(spec, base), encoded, frames,
+        evaluate.forward_mode_renderer(spec, base), encoded, frames,
         np.asarray(inertia.spd_from_params(variables["params"]["inertia"])),
         window=5, stride=2, fit_steps=1, frame_dt=spec.frame_dt, solver=spec.solver, substeps=spec.rk4_substeps,
     )  # fmt: skip
