@@ -257,9 +257,10 @@ def rigid_window_labels(
     middle = (window - STATE_FRAMES) // 2
 
     def one(window_encodings, window_frames):
-        agreed = state_fit.agree_by_symmetries(window_encodings, symmetries).rotations
+        # The five alone: frames a window apart may be further apart than a half-turn.
+        agreed = state_fit.agree_by_symmetries(window_encodings[middle : middle + STATE_FRAMES], symmetries).rotations
         start = model.initial_state_from_encodings(
-            agreed[middle : middle + STATE_FRAMES], inertia_tensor, frame_dt,
+            agreed, inertia_tensor, frame_dt,
             solver=solver, substeps=substeps, frames_before=middle,
         )  # fmt: skip
         # Every stride-th frame: the same rollout, ``stride`` frames a step.

@@ -312,3 +312,25 @@ def test_rigid_body_windows_through_the_pixels_recover_an_euler_top_from_noisy_e
     assert before.mean() > 0.03 and error.max() < 3e-3  # the 8-bit frames limit it, not the fit
     # Each label window is one rigid-body path: its increments obey the same J as the truth's.
     np.testing.assert_allclose(labels[:, 7:], truth[:, 7:], atol=1e-2)
+
+
+def test_a_window_that_turns_further_than_a_half_turn_still_recovers_a_fast_top():
+    # 0.6 rad a frame, a window of 13 frames: 7.2 rad, so frames of one window can be
+    # nearer a half-turn of each other than themselves. Only the five frames the start comes
+    # from are turned to agree; a whole window turned by its medoid broke the start.
+    rng = np.random.default_rng(6)
+    q0 = ScipyRotation.random(random_state=12).as_quat(scalar_first=True)
+    pi0 = np.linalg.solve(INVERSE_INERTIA, 0.6 * np.array([0.48, -0.6, 0.64]))
+    truth = reference_solution(q0, pi0, INVERSE_INERTIA, np.arange(13.0))[0][None]
+    turns = np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(truth[0, :1], -1, -2) @ truth[0])))
+    assert turns.max() > 2.5  # the window's ends are far from its middle
+    noise = ScipyRotation.from_rotvec(rng.normal(size=(13, 3)) * 0.05 / np.sqrt(3)).as_matrix()[None]
+    frames_float = np.asarray(render(jnp.asarray(truth[0])))
+    peak = float(frames_float.max())
+    frames = np.round(frames_float / peak * 255).astype(np.uint8)[None]
+    labels, figures = decoder_refit.rigid_window_labels(
+        lambda rotations: render(rotations) / peak, truth @ noise, frames, np.linalg.inv(INVERSE_INERTIA),
+        window=13, stride=2, fit_steps=4, substeps=8,
+    )  # fmt: skip
+    error = np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(labels, -1, -2) @ truth)))
+    assert figures["windows"] == 1 and error.max() < 5e-3
