@@ -21,7 +21,7 @@ from experiments import xla_cpu
 # Before jax is imported: malloc on huge pages and XLA's training flags (experiments/xla_cpu.py).
 xla_cpu.prepare_process(__name__)
 
-from so3jax import data, evaluate, report, train, windows  # noqa: E402
+from so3jax import report  # noqa: E402
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "An evaluated run directory.", required=True)
 _SPLIT = flags.DEFINE_enum("split", "val", ["val", "test"], "The split whose trajectories are rolled out.")
@@ -44,20 +44,13 @@ def main(argv):
     pose = (evaluation.get("latent" if _SPLIT.value == "test" else "latent_val") or {}).get("alignment")
     if pose is None:
         raise app.UsageError(f"{evaluation_path} holds no alignment of the {_SPLIT.value} split")
-    config = report.load_config(workdir)
-    dataset = data.load_dataset(config.dataset.path)
-    splits = windows.split_trajectories(
-        dataset.images.shape[0],
-        test_fraction=config.dataset.test_fraction,
-        val_fraction=config.dataset.val_fraction,
-        seed=config.seed,
-    )
-    spec = train.model_spec_from_config(config, dataset)
-    protocol = evaluate.Protocol(int(config.eval.first_scored_frame), int(config.eval.horizon))
-    variables, _, _ = report.restore_variables(spec, config, workdir, "latest")
+    run = report.load_run(workdir)
+    spec, protocol = run.spec, run.protocol
     fit_steps = _FIT_STEPS.value or spec.initial_state_fit_steps or 5
-    index = splits[_SPLIT.value][: _TRAJECTORIES.value]
-    rows = report.rollouts_from_aligned_truth(spec, variables, dataset, index, pose, protocol, fit_steps=fit_steps)
+    index = run.splits[_SPLIT.value][: _TRAJECTORIES.value]
+    rows = report.rollouts_from_aligned_truth(
+        spec, run.variables, run.dataset, index, pose, protocol, fit_steps=fit_steps
+    )
     shown = sorted({0, 4, 9, 19, protocol.horizon - 1})
     print(f"{workdir}, {_SPLIT.value} split, {len(index)} trajectories; the fitted rows {fit_steps} iterations")
     own = evaluation["pixel_mse"][_SPLIT.value]["prediction"]["per_trajectory"][: len(index)]

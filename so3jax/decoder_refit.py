@@ -16,8 +16,10 @@ step, every ``checkpoint_every`` steps) and ``report.json`` (the settings it dep
 and when finished the figures and ``decoder.msgpack``'s fingerprint). Every write is
 atomic; a rerun continues from the last saved step to the same result as one without a
 break, and a changed setting or a changed start (another fine-tuned checkpoint) starts
-the stage afresh. `apply` puts a finished refit's decoder onto the variables of the
-checkpoint it started from, and onto no other.
+the stage afresh, but for more rigid-body rounds after a finished refit (below): those
+continue from its decoder, to the result of a run that had them from the start. `apply`
+puts a finished refit's decoder onto the variables of the checkpoint it started from, and
+onto no other.
 
 **Rigid-body rounds.** A decoder fitted at the encoder's rotations learns the encoder's
 systematic errors with the frames: where the encoder reads a view ``b`` radians off, the
@@ -33,11 +35,15 @@ encodings at its middle (`so3jax.state_fit.agree_by_symmetries`, then
 against the pixels of every ``rigid_stride``-th of its frames through the current decoder
 (``rigid_fit_steps`` iterations of `so3jax.state_fit.fit_initial_state`, ``J`` the
 model's), and trains the decoder ``rigid_steps`` steps (peak ``rigid_learning_rate``) on
-the rolled-out windows' rotations in place of the encodings. A rigid-body path over a
-window cannot follow a bias that changes with the view, so each round's labels are
-nearer the rigid-body motion the frames show than the encodings are, and the decoder
-moves with them (bundle adjustment, alternated). Each round's labels are cached
-(``rigid_R.npz``) before its first step, so a resumed refit continues the same round.
+the rolled-out windows' rotations in place of the encodings. Only those five are turned to
+agree by the symmetries: the frames of a window can turn further than a half-turn from
+each other (the custom box's 24 frames turn up to 10 rad), so a window turned as one by
+its medoid broke the start of a fast body. A window whose path ends on median further
+than ``rigid_max_angle`` from its encodings, a fit outside its basin, keeps its encodings.
+A rigid-body path over a window cannot follow a bias that changes with the view, so each
+round's labels are nearer the rigid-body motion the frames show than the encodings are,
+and the decoder moves with them (bundle adjustment, alternated). Each round's labels are cached
+(``rigid_K.npz``, K from 0) before its first step, so a resumed refit continues the same round.
 """
 
 import dataclasses
@@ -83,6 +89,8 @@ class RefitSpec:
       rigid_window: frames a window (clipped to the trajectories' length).
       rigid_stride: every ``rigid_stride``-th frame of a window enters its fit.
       rigid_fit_steps: Levenberg-Marquardt iterations of a window's fit.
+      rigid_max_angle: a window whose fitted path ends further than this from its
+        encodings (radians, the median over its frames) keeps its encodings.
     """
 
     steps: int = 3000
@@ -95,6 +103,7 @@ class RefitSpec:
     rigid_window: int = 24
     rigid_stride: int = 3
     rigid_fit_steps: int = 3
+    rigid_max_angle: float = 0.3
 
     def __post_init__(self):
         for name in ("steps", "rigid_rounds", "rigid_fit_steps"):
@@ -111,6 +120,8 @@ class RefitSpec:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"RefitSpec.{name} must be finite and positive, got {value!r}")
+        if not 0 < self.rigid_max_angle <= np.pi:
+            raise ValueError(f"RefitSpec.rigid_max_angle must be in (0, pi] radians, got {self.rigid_max_angle!r}")
 
     @property
     def total_steps(self) -> int:
@@ -214,6 +225,7 @@ def rigid_window_labels(
     window: int,
     stride: int,
     fit_steps: int,
+    max_angle: float = np.pi,
     frame_dt: float = 1.0,
     solver: dynamics.SolverName = "rk4",
     substeps: int = 1,
@@ -231,6 +243,8 @@ def rigid_window_labels(
       window: frames a window (clipped to ``T``; at least `STATE_FRAMES`).
       stride: every ``stride``-th frame of a window enters its fit.
       fit_steps: Levenberg-Marquardt iterations a window.
+      max_angle: a window whose fitted path is further than this (radians, the median over
+        its frames) from its encodings keeps its encodings: a fit that left the basin.
       frame_dt: time between frames.
       solver: `so3jax.dynamics.rollout` solver.
       substeps: RK4 steps a frame.
@@ -241,7 +255,8 @@ def rigid_window_labels(
       ``(labels, figures)``: ``(N, T, 3, 3)`` float32 rotations of the fitted windows (a
       frame in two windows takes the later's), and ``{"windows", "cost_before",
       "cost_after"}``, the mean squared pixel error summed over a window's fitted frames
-      at its start and after its fit.
+      at its start and after its fit, and ``"kept"``, the windows that kept their
+      encodings (``max_angle``).
     """
     encodings = np.asarray(encodings, np.float32)
     count, length = encodings.shape[:2]
@@ -271,16 +286,19 @@ def rigid_window_labels(
         path = dynamics.rollout(
             fit.state.q, fit.state.pi, inverse_inertia, frame_dt, window - 1, solver=solver, substeps=substeps
         )
-        return so3.quaternion_to_rotation(path.q), fit.initial_cost, fit.cost
+        rotations = so3.quaternion_to_rotation(path.q)
+        moved = jnp.median(so3.rotation_angle(jnp.swapaxes(window_encodings, -1, -2) @ rotations))
+        keep = moved > max_angle
+        return jnp.where(keep, window_encodings, rotations), fit.initial_cost, fit.cost, keep
 
     fit_chunk = jax.jit(jax.vmap(one))
     pairs = [(n, begin) for n in range(count) for begin in starts]
     labels = np.array(encodings)
-    before, after = [], []
+    before, after, kept = [], [], 0
     progress = tqdm(total=len(pairs), desc="rigid-body windows", unit="window", disable=not show_progress)
     for first in range(0, len(pairs), chunk):
         block = pairs[first : first + chunk]
-        rotations, cost_before, cost_after = fit_chunk(
+        rotations, cost_before, cost_after, keep = fit_chunk(
             jnp.asarray(np.stack([encodings[n, b : b + window] for n, b in block])),
             jnp.asarray(np.stack([frames[n, b : b + window] for n, b in block])),
         )
@@ -288,18 +306,37 @@ def rigid_window_labels(
             labels[n, b : b + window] = path
         before.append(np.asarray(cost_before))
         after.append(np.asarray(cost_after))
+        kept += int(np.sum(np.asarray(keep)))
         progress.update(len(block))
     progress.close()
     figures = {
         "windows": len(pairs),
         "cost_before": float(np.mean(np.concatenate(before))),
         "cost_after": float(np.mean(np.concatenate(after))),
+        "kept": kept,
     }
     return labels.astype(np.float32), figures
 
 
 def _settings(spec: RefitSpec, start: str, train_images: np.ndarray) -> dict:
     return {**dataclasses.asdict(spec), "start": start, "train_shape": list(train_images.shape)}
+
+
+# The settings of the refit's own phase: a finished refit that shares them, and whose rounds
+# (if any) are the first of the new settings', is continued, not redone.
+_BASE_SETTINGS = ("steps", "batch", "learning_rate", "checkpoint_every", "start", "train_shape")
+
+
+def _continues(finished: dict, settings: dict) -> bool:
+    """Whether a refit finished under ``finished`` is the start of one under ``settings``."""
+    if finished == settings or any(finished.get(name) != settings[name] for name in _BASE_SETTINGS):
+        return False
+    if finished.get("rigid_rounds", 0) == 0:
+        return True
+    rounds = [name for name in settings if name.startswith("rigid_") and name != "rigid_rounds"]
+    return finished["rigid_rounds"] < settings["rigid_rounds"] and all(
+        finished.get(name) == settings[name] for name in rounds
+    )
 
 
 def _read_report(cache_dir: pathlib.Path) -> dict:
@@ -346,6 +383,30 @@ def refit_decoder(
     if report.get("settings") == settings and (applied := apply(cache_dir, variables)) is not None:
         return applied
     resumable = report.get("settings") == settings
+    if not resumable and "decoder" in report and _continues(report["settings"], settings) and write:
+        # More rounds after a finished refit: its decoder at its last step is where the new
+        # rounds start (a round starts Adam afresh), so the result is a straight run's.
+        finished = report["settings"]
+        done = finished["steps"] + finished.get("rigid_rounds", 0) * finished.get("rigid_steps", 0)
+        target = {"params": variables["params"]["decoder"], "batch_stats": variables["batch_stats"]["decoder"]}
+        decoder = flax.serialization.from_state_dict(
+            target, flax.serialization.msgpack_restore(decoder_path.read_bytes())
+        )
+        saved = {
+            "step": done,
+            "params": decoder["params"],
+            "batch_stats": decoder["batch_stats"],
+            "opt_state": _optimizer(1, 1.0).init(decoder["params"]),
+        }
+        payload = {
+            "state": flax.serialization.to_state_dict(saved),
+            "seconds": float(report["seconds"]),
+            "rounds": json.dumps(report.get(_ROUNDS, [])).encode(),
+        }
+        atomic.write_bytes(cache_dir / _STATE, flax.serialization.msgpack_serialize(payload))
+        atomic.write_text(cache_dir / _REPORT, json.dumps({"settings": settings}, indent=2) + "\n")
+        log(f"decoder refit: continuing the finished refit of {cache_dir} ({done} steps) with more rigid-body rounds")
+        resumable = True
     if report and not resumable:
         log(f"decoder refit: {cache_dir} was made from other settings or another checkpoint; starting it afresh")
     tick = time.perf_counter()
@@ -408,6 +469,7 @@ def refit_decoder(
                     evaluate.forward_mode_renderer(model_spec, current), rotations, frames,
                     np.asarray(inertia.spd_from_params(variables["params"]["inertia"])),
                     window=spec.rigid_window, stride=spec.rigid_stride, fit_steps=spec.rigid_fit_steps,
+                    max_angle=spec.rigid_max_angle,
                     frame_dt=model_spec.frame_dt, solver=model_spec.solver, substeps=model_spec.rk4_substeps,
                     show_progress=show_progress,
                 )  # fmt: skip
@@ -422,7 +484,8 @@ def refit_decoder(
                 log(
                     f"decoder refit: rigid-body round {round_index + 1} of {spec.rigid_rounds}: "
                     f"{round_figures['windows']} windows fitted in {round_figures['fit_seconds']:.0f} s, pixel cost "
-                    f"{round_figures['cost_before']:.2f} -> {round_figures['cost_after']:.2f}"
+                    f"{round_figures['cost_before']:.2f} -> {round_figures['cost_after']:.2f}, "
+                    f"{round_figures['kept']} kept their encodings"
                 )
         phase = dataclasses.replace(spec, steps=length, learning_rate=peak)
         optimizer, step_fn = make_refit_step(phase, model_spec, variables, frames, inputs)

@@ -20,6 +20,7 @@ import json
 import logging
 import pathlib
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -141,6 +142,70 @@ def load_config(workdir: pathlib.Path, defaults: ml_collections.ConfigDict | Non
     config = ml_collections.ConfigDict(defaults.to_dict())
     config.update(stored)
     return config
+
+
+class Run(NamedTuple):
+    """A trained run opened for evaluation (`load_run`).
+
+    Attributes:
+      config: its resolved config.
+      dataset: the dataset it trained on.
+      splits: ``{"train", "val", "test"}`` trajectory indices (`so3jax.windows.split_trajectories`).
+      spec: its model.
+      protocol: its evaluation protocol.
+      variables: the restored variables (`restore_variables`).
+      step: the restored checkpoint's step.
+      refit: the applied decoder refit's figures, or None.
+    """
+
+    config: ml_collections.ConfigDict
+    dataset: data.RigidBodyDataset
+    splits: dict
+    spec: model.ModelSpec
+    protocol: evaluate.Protocol
+    variables: model.Variables
+    step: int
+    refit: dict | None
+
+
+def load_run(
+    workdir: pathlib.Path,
+    config: ml_collections.ConfigDict | None = None,
+    *,
+    checkpoint: str = "latest",
+    notify=logging.warning,
+) -> Run:
+    """A run's config, dataset, splits, model, protocol and variables, checked before any compute.
+
+    Args:
+      workdir: a directory written by ``experiments.run``.
+      config: its config as read by `load_config` (default) and then changed by the caller
+        (evaluation-only overrides).
+      checkpoint: ``"latest"`` or ``"best"``.
+      notify: receives a line for each damaged checkpoint skipped.
+
+    Raises:
+      ValueError: a missing or regenerated dataset (naming ``config.json``), a protocol the
+        trajectories cannot hold, or no checkpoint that restores.
+    """
+    workdir = pathlib.Path(workdir)
+    config = load_config(workdir) if config is None else config
+    dataset = data.load_dataset(config.dataset.path)
+    # The data the run trained on, or refuse: a dataset regenerated since is another one.
+    # Only the fields config.json itself holds count (defaults are not what the run used).
+    stored_generation = json.loads((workdir / "config.json").read_text()).get("dataset", {}).get("generation", {})
+    data.check_generation(config.dataset.path, dataset.metadata, stored_generation, source=str(workdir / "config.json"))
+    splits = windows.split_trajectories(
+        dataset.images.shape[0],
+        test_fraction=config.dataset.test_fraction,
+        val_fraction=config.dataset.val_fraction,
+        seed=config.seed,
+    )
+    spec = train.model_spec_from_config(config, dataset)
+    protocol = evaluate.Protocol(int(config.eval.first_scored_frame), int(config.eval.horizon))
+    protocol.check(dataset.images.shape[1], evaluate.conditioning_frames(spec))
+    variables, step, refit = restore_variables(spec, config, workdir, checkpoint, notify=notify)
+    return Run(config, dataset, splits, spec, protocol, variables, step, refit)
 
 
 def restore_variables(spec: model.ModelSpec, config, workdir: pathlib.Path, checkpoint: str, *, notify=logging.warning):
@@ -653,23 +718,11 @@ def evaluate_workdir(
     overrides = (initial_state_fit_steps, initial_state_symmetry_check, initial_state_consensus_angle)
     if any(override is not None for override in overrides):
         train.validate_config(config)
-    dataset = data.load_dataset(config.dataset.path)
-    # The data the run trained on, or refuse: a dataset regenerated since is another one.
-    # Only the fields config.json itself holds count (defaults are not what the run used).
-    stored_generation = json.loads((workdir / "config.json").read_text()).get("dataset", {}).get("generation", {})
-    data.check_generation(config.dataset.path, dataset.metadata, stored_generation, source=str(workdir / "config.json"))
+    run = load_run(workdir, config, checkpoint=checkpoint, notify=notify)
+    dataset, splits, spec, protocol, variables = run.dataset, run.splits, run.spec, run.protocol, run.variables
+    step, refit = run.step, run.refit
     metrics_path = workdir / "metrics.jsonl"
     records = read_metrics(metrics_path, notify=notify) if metrics_path.exists() else []  # before the long work
-    splits = windows.split_trajectories(
-        dataset.images.shape[0],
-        test_fraction=config.dataset.test_fraction,
-        val_fraction=config.dataset.val_fraction,
-        seed=config.seed,
-    )
-    spec = train.model_spec_from_config(config, dataset)
-    protocol = evaluate.Protocol(int(config.eval.first_scored_frame), int(config.eval.horizon))
-    protocol.check(dataset.images.shape[1], evaluate.conditioning_frames(spec))
-    variables, step, refit = restore_variables(spec, config, workdir, checkpoint, notify=notify)
     mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
     rows, results, seconds = {}, {}, {}
     for split in ("train", "val", "test"):

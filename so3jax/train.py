@@ -288,6 +288,10 @@ def decoder_refit_spec_from_config(config: ml_collections.ConfigDict) -> decoder
         if not (isinstance(rate, int | float) and not isinstance(rate, bool) and math.isfinite(rate) and rate > 0):
             raise ValueError(f"config.decoder_refit.{field} must be finite and positive, got {rate!r}")
         values[field] = float(rate)
+    angle = fields.get("rigid_max_angle", defaults.rigid_max_angle)
+    if not (isinstance(angle, int | float) and not isinstance(angle, bool) and 0 < angle <= math.pi):
+        raise ValueError(f"config.decoder_refit.rigid_max_angle must be in (0, pi] radians, got {angle!r}")
+    values["rigid_max_angle"] = float(angle)
     if values["steps"] == 0 and values["rigid_rounds"] == 0:
         return None
     return decoder_refit.RefitSpec(**values)

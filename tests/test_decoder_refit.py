@@ -27,6 +27,21 @@ def _leaves_equal(a, b) -> bool:
     return all(jax.tree.leaves(jax.tree.map(lambda x, y: np.array_equal(np.asarray(x), np.asarray(y)), a, b)))
 
 
+def _killed_after_saving(monkeypatch, step: int, run) -> None:
+    """Runs ``run()`` with the refit's state saves intact up to step ``step``'s, killed right after it."""
+    real_write = atomic.write_bytes
+
+    def write_then_die(path, payload):
+        real_write(path, payload)
+        if path.name == "state.msgpack" and int(flax.serialization.msgpack_restore(payload)["state"]["step"]) == step:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(decoder_refit.atomic, "write_bytes", write_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    monkeypatch.setattr(decoder_refit.atomic, "write_bytes", real_write)
+
+
 def test_the_refit_step_is_adam_s_first_step_on_the_decoder_mse_at_the_given_rotations(start):
     spec, variables, frames = start
     rotations = ScipyRotation.random(18, random_state=1).as_matrix().astype(np.float32).reshape(3, 6, 3, 3)
@@ -80,23 +95,12 @@ def test_a_refit_lowers_the_floor_moves_the_decoder_alone_and_resumes_to_the_sam
     assert floor(straight) < floor(variables)
 
     # Killed after the step-4 save: the rerun says where it resumes and ends where the straight run did.
-    real_write = atomic.write_bytes
-
-    writes = []
-
-    def write_then_die(path, payload):
-        real_write(path, payload)
-        if path.name == "state.msgpack":
-            writes.append(path)
-            if len(writes) == 2:  # the saves of steps 2 and 4
-                raise KeyboardInterrupt
-
-    monkeypatch.setattr(decoder_refit.atomic, "write_bytes", write_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        decoder_refit.refit_decoder(
+    _killed_after_saving(
+        monkeypatch, 4,
+        lambda: decoder_refit.refit_decoder(
             refit, spec, variables, frames, key=key, cache_dir=tmp_path / "killed", show_progress=False
-        )
-    monkeypatch.setattr(decoder_refit.atomic, "write_bytes", real_write)
+        ),
+    )  # fmt: skip
     lines = []
     resumed, _ = decoder_refit.refit_decoder(
         refit, spec, variables, frames, key=key, cache_dir=tmp_path / "killed", show_progress=False, log=lines.append
@@ -133,6 +137,7 @@ def test_rigid_body_rounds_train_on_windows_fitted_through_the_refit_s_decoder_a
     refit = decoder_refit.RefitSpec(
         steps=2, batch=4, learning_rate=3e-3, checkpoint_every=2,
         rigid_rounds=1, rigid_steps=4, rigid_window=5, rigid_stride=2, rigid_fit_steps=1,
+        rigid_max_angle=np.pi,  # an untrained decoder's fits end anywhere: keep none of the encodings
     )  # fmt: skip
     key = jax.random.key(2)
     straight, figures = decoder_refit.refit_decoder(
@@ -143,20 +148,12 @@ def test_rigid_body_rounds_train_on_windows_fitted_through_the_refit_s_decoder_a
     assert not list((tmp_path / "straight").glob("rigid_*.npz"))  # a finished refit keeps its result only
 
     # Killed in the round, after its labels and the step-4 save: the rerun resumes there.
-    real_write = atomic.write_bytes
-
-    def write_then_die(path, payload):
-        real_write(path, payload)
-        if path.name == "state.msgpack" and "step" in str(flax.serialization.msgpack_restore(payload)["state"]):
-            if int(flax.serialization.msgpack_restore(payload)["state"]["step"]) == 4:
-                raise KeyboardInterrupt
-
-    monkeypatch.setattr(decoder_refit.atomic, "write_bytes", write_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        decoder_refit.refit_decoder(
+    _killed_after_saving(
+        monkeypatch, 4,
+        lambda: decoder_refit.refit_decoder(
             refit, spec, variables, frames, key=key, cache_dir=tmp_path / "killed", show_progress=False
-        )
-    monkeypatch.setattr(decoder_refit.atomic, "write_bytes", real_write)
+        ),
+    )  # fmt: skip
     # The round's labels are the windows fitted through the decoder of the refit's 2 steps.
     base, _ = decoder_refit.refit_decoder(
         dataclasses.replace(refit, rigid_rounds=0), spec, variables, frames, key=key,
@@ -179,6 +176,13 @@ def test_rigid_body_rounds_train_on_windows_fitted_through_the_refit_s_decoder_a
     assert not any("rigid-body round" in line for line in lines)  # the labels were read back, not refitted
     assert _leaves_equal(resumed, straight)
     assert resumed_figures["rigid_rounds"][0]["windows"] == 6
+    # The round asked of the finished refit without it continues from its decoder, not afresh.
+    lines = []
+    continued, _ = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=key, cache_dir=tmp_path / "base", show_progress=False, log=lines.append
+    )
+    assert any("continuing the finished refit" in line for line in lines)
+    assert not any("afresh" in line for line in lines) and _leaves_equal(continued, straight)
     config = test_config.get_config()
     with config.unlocked():
         config.decoder_refit.rigid_rounds = 1
@@ -231,6 +235,8 @@ def test_a_run_refits_its_decoder_and_evaluation_restores_it(tiny_dataset, tmp_p
         ("rigid_window", 4, "config.decoder_refit.rigid_window must be an integer >= 5, got 4"),
         ("rigid_stride", 0, "config.decoder_refit.rigid_stride must be a positive integer, got 0"),
         ("rigid_learning_rate", 0.0, "config.decoder_refit.rigid_learning_rate must be finite and positive, got 0.0"),
+        ("rigid_max_angle", 4.0, "config.decoder_refit.rigid_max_angle must be in (0, pi] radians, got 4.0"),
+        ("rigid_max_angle", 0, "config.decoder_refit.rigid_max_angle must be in (0, pi] radians, got 0"),
     ],
 )
 def test_bad_refit_settings_are_named_before_work_starts(field, value, message):

@@ -16,7 +16,7 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation as ScipyRotation
 
-from so3jax import data, evaluate, model, report, train, windows
+from so3jax import evaluate, model, report
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PROTOCOL = evaluate.Protocol(first_scored_frame=9, horizon=4)
@@ -570,15 +570,8 @@ def test_the_rollout_from_the_aligned_true_state_with_the_true_j_is_the_aligned_
     # true-J row retraces the truth and decodes as the decoder at the aligned truth does.
     workdir, _ = evaluated_workdir
     result = json.loads((workdir / "eval.json").read_text())
-    config = report.load_config(workdir)
-    dataset = data.load_dataset(config.dataset.path)
-    spec = train.model_spec_from_config(config, dataset)
-    protocol = evaluate.Protocol(int(config.eval.first_scored_frame), int(config.eval.horizon))
-    variables, _, _ = report.restore_variables(spec, config, workdir, "latest")
-    index = windows.split_trajectories(
-        dataset.images.shape[0], test_fraction=config.dataset.test_fraction,
-        val_fraction=config.dataset.val_fraction, seed=config.seed,
-    )["test"]  # fmt: skip
+    run = report.load_run(workdir)
+    spec, variables, dataset, protocol, index = run.spec, run.variables, run.dataset, run.protocol, run.splits["test"]
     rows = report.rollouts_from_aligned_truth(
         spec, variables, dataset, index, result["latent"]["alignment"], protocol, fit_steps=1
     )

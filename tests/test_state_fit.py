@@ -308,10 +308,19 @@ def test_rigid_body_windows_through_the_pixels_recover_an_euler_top_from_noisy_e
     )  # fmt: skip
     error = np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(labels, -1, -2) @ truth)))
     before = np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(encodings, -1, -2) @ truth)))
-    assert figures["windows"] == 6 and figures["cost_after"] < figures["cost_before"]
+    assert figures["windows"] == 6 and figures["cost_after"] < figures["cost_before"] and figures["kept"] == 0
     assert before.mean() > 0.03 and error.max() < 3e-3  # the 8-bit frames limit it, not the fit
     # Each label window is one rigid-body path: its increments obey the same J as the truth's.
     np.testing.assert_allclose(labels[:, 7:], truth[:, 7:], atol=1e-2)
+    # A window whose path ends further from its encodings than max_angle keeps them: the
+    # fitted paths are 0.04-0.05 rad from these encodings on median, so at 0.02 all are.
+    moved = np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(encodings, -1, -2) @ labels)))
+    kept_labels, kept_figures = decoder_refit.rigid_window_labels(
+        scaled, encodings, frames.reshape(2, 13, 16, 16, 3), np.linalg.inv(INVERSE_INERTIA),
+        window=6, stride=2, fit_steps=4, substeps=8, chunk=4, max_angle=0.02,
+    )  # fmt: skip
+    assert np.median(moved) > 0.03 and kept_figures["kept"] == 6
+    np.testing.assert_array_equal(kept_labels, encodings.astype(np.float32))
 
 
 def test_a_window_that_turns_further_than_a_half_turn_still_recovers_a_fast_top():

@@ -183,6 +183,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.decoder_refit.rigid_window = 24  # frames a window
     config.decoder_refit.rigid_stride = 3  # every third frame of a window enters its fit
     config.decoder_refit.rigid_fit_steps = 3  # Levenberg-Marquardt iterations a window
+    # A window whose fitted path is on median further than this from its encodings (a fit
+    # that left its basin) keeps its encodings; radians.
+    config.decoder_refit.rigid_max_angle = 0.3
 
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3
