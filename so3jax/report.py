@@ -718,11 +718,11 @@ def evaluate_workdir(
     overrides = (initial_state_fit_steps, initial_state_symmetry_check, initial_state_consensus_angle)
     if any(override is not None for override in overrides):
         train.validate_config(config)
+    metrics_path = workdir / "metrics.jsonl"
+    records = read_metrics(metrics_path, notify=notify) if metrics_path.exists() else []  # before the long work
     run = load_run(workdir, config, checkpoint=checkpoint, notify=notify)
     dataset, splits, spec, protocol, variables = run.dataset, run.splits, run.spec, run.protocol, run.variables
     step, refit = run.step, run.refit
-    metrics_path = workdir / "metrics.jsonl"
-    records = read_metrics(metrics_path, notify=notify) if metrics_path.exists() else []  # before the long work
     mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
     rows, results, seconds = {}, {}, {}
     for split in ("train", "val", "test"):
