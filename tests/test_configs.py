@@ -12,7 +12,7 @@ from ml_collections import config_flags
 
 from datagen import custom_body, generate
 from experiments import datasets
-from experiments.configs import cpu, default, leaky_decoder, lstm, methods, neural_ode, no_dyn, test
+from experiments.configs import cpu, default, leaky_decoder, lstm, methods, neural_ode, no_dyn, pose, quickstart, test
 from so3jax import data, train
 
 
@@ -37,6 +37,14 @@ def test_the_cpu_recipe_runs_on_each_dataset_and_its_methods_share_data_and_budg
         )
     assert lstm.get_config(f"cpu/{preset}").model.dynamics == "lstm"
     assert leaky_decoder.get_config(f"cpu/{preset}").model.unpool_with_ground_truth_indices
+
+
+def test_the_pose_first_default_has_the_rigid_body_round_and_the_quickstart_no_refit():
+    # The quickstart's figures were measured without any refit: a round on its own would
+    # still run (decoder_refit.steps = 0 with rigid_rounds > 0 is a round without the refit).
+    spec = train.decoder_refit_spec_from_config(pose.get_config("nu_cube"))
+    assert spec.steps == 12000 and spec.rigid_rounds == 1 and spec.rigid_stride == 4
+    assert train.decoder_refit_spec_from_config(quickstart.get_config()) is None
 
 
 def test_a_bad_base_or_dataset_is_named():

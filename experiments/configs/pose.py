@@ -82,12 +82,15 @@ def get_config(preset: str = "uniform_prism"):
     # and 4.90 at 3e-4, 1e-3, 2e-3, 4e-3 and 8e-3, floor 5.44, 4.98, 4.72, 4.45 and 4.56; the
     # same time a step; BUILD_NOTES.md, "The refit's step size").
     config.decoder_refit.learning_rate = 4e-3
-    # No rigid-body round (config.decoder_refit.rigid_rounds, so3jax/decoder_refit.py): on
-    # validation it lowers the 30-step MSE on all four presets (5.59 -> 5.07, 6.62 -> 5.92,
-    # 4.60 -> 4.29, 5.69 -> 5.13), but on the untuned custom box, which turns up to 0.45 rad a
-    # frame, its windows' fits fail and the decoder is ruined; BUILD_NOTES.md, "The decoder's
-    # pose bias, and a rigid-body round". With it: --config.decoder_refit.rigid_rounds=1
-    # --config.decoder_refit.rigid_stride=4.
+    # Then one rigid-body round (config.decoder_refit.rigid_rounds, so3jax/decoder_refit.py):
+    # 4000 more steps at the rotations of rigid-body windows fitted to every fourth frame's
+    # pixels. Chosen on validation: the 30-step MSE 5.59 -> 5.07 (uniform prism), 6.62 ->
+    # 5.92 (uniform cube), 4.60 -> 4.29 (nu cube), 5.69 -> 5.13 (nu prism), the floor lower
+    # on all four; the untuned custom box's windows failed until only the five encodings a
+    # window's start comes from were turned to agree by the symmetries, and with that 4.94 ->
+    # 4.53 (BUILD_NOTES.md, "The decoder's pose bias, and a rigid-body round").
+    config.decoder_refit.rigid_rounds = 1
+    config.decoder_refit.rigid_stride = 4
     # The decoder's two hidden layers widened from the paper's 84 and 120 to 256 and 512 (the
     # decoder still sees the rotation alone). Chosen on validation (uniform prism, one command
     # from a clean workdir each: floor 3.74 against 4.42, 30-step MSE 7.64 against 8.43, the
