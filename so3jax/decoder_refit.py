@@ -329,7 +329,7 @@ _BASE_SETTINGS = ("steps", "batch", "learning_rate", "checkpoint_every", "start"
 
 def _continues(finished: dict, settings: dict) -> bool:
     """Whether a refit finished under ``finished`` is the start of one under ``settings``."""
-    if finished == settings or any(finished.get(name) != settings[name] for name in _BASE_SETTINGS):
+    if any(finished.get(name) != settings[name] for name in _BASE_SETTINGS):
         return False
     if finished.get("rigid_rounds", 0) == 0:
         return True
@@ -337,6 +337,12 @@ def _continues(finished: dict, settings: dict) -> bool:
     return finished["rigid_rounds"] < settings["rigid_rounds"] and all(
         finished.get(name) == settings[name] for name in rounds
     )
+
+
+def _read_decoder(path: pathlib.Path, variables: model.Variables) -> dict:
+    """``{"params", "batch_stats"}`` of the decoder saved at ``path``, shaped as ``variables``'."""
+    target = {"params": variables["params"]["decoder"], "batch_stats": variables["batch_stats"]["decoder"]}
+    return flax.serialization.from_state_dict(target, flax.serialization.msgpack_restore(path.read_bytes()))
 
 
 def _read_report(cache_dir: pathlib.Path) -> dict:
@@ -388,10 +394,7 @@ def refit_decoder(
         # rounds start (a round starts Adam afresh), so the result is a straight run's.
         finished = report["settings"]
         done = finished["steps"] + finished.get("rigid_rounds", 0) * finished.get("rigid_steps", 0)
-        target = {"params": variables["params"]["decoder"], "batch_stats": variables["batch_stats"]["decoder"]}
-        decoder = flax.serialization.from_state_dict(
-            target, flax.serialization.msgpack_restore(decoder_path.read_bytes())
-        )
+        decoder = _read_decoder(decoder_path, variables)
         saved = {
             "step": done,
             "params": decoder["params"],
@@ -554,8 +557,7 @@ def apply(cache_dir: pathlib.Path, variables: model.Variables) -> tuple[model.Va
     variables = jax.tree.map(np.asarray, jax.device_get(variables))
     if figures["start"] != fingerprint(variables):
         return None
-    target = {"params": variables["params"]["decoder"], "batch_stats": variables["batch_stats"]["decoder"]}
-    decoder = flax.serialization.from_state_dict(target, flax.serialization.msgpack_restore(decoder_path.read_bytes()))
+    decoder = _read_decoder(decoder_path, variables)
     refitted = _with_decoder(variables, decoder["params"], decoder["batch_stats"])
     if fingerprint(refitted) != figures["decoder"]:
         return None
