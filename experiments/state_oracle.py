@@ -4,8 +4,9 @@
 
 Splits an evaluated run's 30-step error into what its parts cost
 (`so3jax.report.rollouts_from_aligned_truth`): each trajectory's state taken from the
-aligned true rotations of its conditioning frames and rolled out with the learned ``J`` and
-with the true one, each without and with the fit of that state to the conditioning pixels.
+aligned truth at its first conditioning frame (the rotation, and the dataset's momentum as a
+body rate) and rolled out with the learned ``J`` and with the true one, each without and
+with the fit of that state to the conditioning pixels.
 Reads ``DIR/eval.json`` for the split's alignment (so run ``experiments.evaluate`` first)
 and prints the pixel MSE x1e3 and the angle to the aligned truth at a few horizons.
 Diagnostics only: training and evaluation never read the true rotations.

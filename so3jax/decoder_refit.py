@@ -31,7 +31,9 @@ away from it, and the 30-step error from that state rises from 2.94 to 5.59 (x1e
 every training trajectory into windows of ``rigid_window`` frames (the last one ending at
 the trajectory's end, overlapping its neighbour), takes each window's state from the five
 encodings at its middle (`so3jax.state_fit.agree_by_symmetries`, then
-`so3jax.model.initial_state_from_encodings`, rolled back to its first frame), refines it
+`so3jax.model.initial_state_from_encodings`, rolled back to its first frame) or, with
+``rigid_start = "trajectory"``, from a rigid-body rollout fitted through all of its
+encodings (`so3jax.trajectory_fit`, a Cauchy loss, ``J`` held at the model's), refines it
 against the pixels of every ``rigid_stride``-th of its frames through the current decoder
 (``rigid_fit_steps`` iterations of `so3jax.state_fit.fit_initial_state`, ``J`` the
 model's), and trains the decoder ``rigid_steps`` steps (peak ``rigid_learning_rate``) on
@@ -42,7 +44,11 @@ its medoid broke the start of a fast body. A window whose path ends on median fu
 than ``rigid_max_angle`` from its encodings, a fit outside its basin, keeps its encodings.
 A rigid-body path over a window cannot follow a bias that changes with the view, so each
 round's labels are nearer the rigid-body motion the frames show than the encodings are,
-and the decoder moves with them (bundle adjustment, alternated). Each round's labels are cached
+and the decoder moves with them (bundle adjustment, alternated). The longer the window, the
+less of the bias its six numbers can follow; but the five middle encodings' rate, carried
+to the ends of a long window, leaves the pixel fit's basin (the custom box's windows of 96
+frames: a tenth of their frames ended over 0.17 rad off), which the fit through every
+encoding does not. Each round's labels are cached
 (``rigid_K.npz``, K from 0) before its first step, so a resumed refit continues the same round.
 """
 
@@ -60,13 +66,14 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from so3jax import atomic, dynamics, evaluate, inertia, model, pose_init, so3, state_fit
+from so3jax import atomic, dynamics, evaluate, inertia, model, pose_init, so3, state_fit, trajectory_fit
 
 REFIT_DIR = "decoder_refit"
 _ENCODINGS, _STATE, _DECODER, _REPORT = "encodings.npz", "state.msgpack", "decoder.msgpack", "report.json"
 _FIGURES = ("steps", "seconds", "mse", "start", "decoder")  # a finished refit's entries of report.json
 _ROUNDS = "rigid_rounds"  # and, with rigid-body rounds, each round's figures
 STATE_FRAMES = 5  # encodings at a window's middle that its start is taken from
+RIGID_STARTS = ("middle", "trajectory")  # where a window's state starts (module docstring)
 
 
 def _rigid_labels_path(cache_dir: pathlib.Path, index: int) -> pathlib.Path:
@@ -91,6 +98,8 @@ class RefitSpec:
       rigid_fit_steps: Levenberg-Marquardt iterations of a window's fit.
       rigid_max_angle: a window whose fitted path ends further than this from its
         encodings (radians, the median over its frames) keeps its encodings.
+      rigid_start: a window's start, from its five middle encodings (``"middle"``) or a
+        rigid-body rollout through all of them (``"trajectory"``).
     """
 
     steps: int = 3000
@@ -104,6 +113,7 @@ class RefitSpec:
     rigid_stride: int = 3
     rigid_fit_steps: int = 3
     rigid_max_angle: float = 0.3
+    rigid_start: str = "middle"
 
     def __post_init__(self):
         for name in ("steps", "rigid_rounds", "rigid_fit_steps"):
@@ -122,6 +132,8 @@ class RefitSpec:
                 raise ValueError(f"RefitSpec.{name} must be finite and positive, got {value!r}")
         if not 0 < self.rigid_max_angle <= np.pi:
             raise ValueError(f"RefitSpec.rigid_max_angle must be in (0, pi] radians, got {self.rigid_max_angle!r}")
+        if self.rigid_start not in RIGID_STARTS:
+            raise ValueError(f"RefitSpec.rigid_start must be one of {RIGID_STARTS}, got {self.rigid_start!r}")
 
     @property
     def total_steps(self) -> int:
@@ -226,6 +238,7 @@ def rigid_window_labels(
     stride: int,
     fit_steps: int,
     max_angle: float = np.pi,
+    start: str = "middle",
     frame_dt: float = 1.0,
     solver: dynamics.SolverName = "rk4",
     substeps: int = 1,
@@ -245,6 +258,9 @@ def rigid_window_labels(
       fit_steps: Levenberg-Marquardt iterations a window.
       max_angle: a window whose fitted path is further than this (radians, the median over
         its frames) from its encodings keeps its encodings: a fit that left the basin.
+      start: each window's state before its pixel fit: from its five middle encodings
+        (``"middle"``) or from a rigid-body rollout fitted through all of its encodings
+        (``"trajectory"``, `so3jax.trajectory_fit` with ``J`` held).
       frame_dt: time between frames.
       solver: `so3jax.dynamics.rollout` solver.
       substeps: RK4 steps a frame.
@@ -255,8 +271,9 @@ def rigid_window_labels(
       ``(labels, figures)``: ``(N, T, 3, 3)`` float32 rotations of the fitted windows (a
       frame in two windows takes the later's), and ``{"windows", "cost_before",
       "cost_after"}``, the mean squared pixel error summed over a window's fitted frames
-      at its start and after its fit, and ``"kept"``, the windows that kept their
-      encodings (``max_angle``).
+      at its start and after its fit, ``"kept"``, the windows that kept their
+      encodings (``max_angle``), and ``"start_seconds"``, the time of the rollouts
+      through the encodings (0 for the middle start).
     """
     encodings = np.asarray(encodings, np.float32)
     count, length = encodings.shape[:2]
@@ -265,22 +282,27 @@ def rigid_window_labels(
     window = min(window, length)
     if window < STATE_FRAMES:
         raise ValueError(f"the windows need at least {STATE_FRAMES} frames, got trajectories of {length}")
+    if start not in RIGID_STARTS:
+        raise ValueError(f"start must be one of {RIGID_STARTS}, got {start!r}")
     starts = window_starts(length, window)
     inertia_tensor = jnp.asarray(inertia_tensor, jnp.float32)
     inverse_inertia = jnp.linalg.inv(inertia_tensor)
     symmetries = state_fit.inertia_symmetries(inertia_tensor)
     middle = (window - STATE_FRAMES) // 2
 
-    def one(window_encodings, window_frames):
-        # The five alone: frames a window apart may be further apart than a half-turn.
-        agreed = state_fit.agree_by_symmetries(window_encodings[middle : middle + STATE_FRAMES], symmetries).rotations
-        start = model.initial_state_from_encodings(
-            agreed, inertia_tensor, frame_dt,
-            solver=solver, substeps=substeps, frames_before=middle,
-        )  # fmt: skip
+    def one(window_encodings, window_frames, given):
+        if given is None:
+            # The five alone: frames a window apart may be further apart than a half-turn.
+            agreed = state_fit.agree_by_symmetries(
+                window_encodings[middle : middle + STATE_FRAMES], symmetries
+            ).rotations
+            given = model.initial_state_from_encodings(
+                agreed, inertia_tensor, frame_dt,
+                solver=solver, substeps=substeps, frames_before=middle,
+            )  # fmt: skip
         # Every stride-th frame: the same rollout, ``stride`` frames a step.
         fit = state_fit.fit_initial_state(
-            render, window_frames.astype(jnp.float32)[::stride] / 255.0, start, inverse_inertia, frame_dt * stride,
+            render, window_frames.astype(jnp.float32)[::stride] / 255.0, given, inverse_inertia, frame_dt * stride,
             steps=fit_steps, solver=solver, substeps=substeps * stride,
         )  # fmt: skip
         path = dynamics.rollout(
@@ -293,6 +315,12 @@ def rigid_window_labels(
 
     fit_chunk = jax.jit(jax.vmap(one))
     pairs = [(n, begin) for n in range(count) for begin in starts]
+    given, tick = None, time.perf_counter()
+    if start == "trajectory":
+        given = _trajectory_starts(
+            np.stack([encodings[n, b : b + window] for n, b in pairs]), inertia_tensor, frame_dt, show_progress
+        )
+    start_seconds = round(time.perf_counter() - tick, 1)
     labels = np.array(encodings)
     before, after, kept = [], [], 0
     progress = tqdm(total=len(pairs), desc="rigid-body windows", unit="window", disable=not show_progress)
@@ -301,6 +329,7 @@ def rigid_window_labels(
         rotations, cost_before, cost_after, keep = fit_chunk(
             jnp.asarray(np.stack([encodings[n, b : b + window] for n, b in block])),
             jnp.asarray(np.stack([frames[n, b : b + window] for n, b in block])),
+            None if given is None else dynamics.RigidBodyState(*(leaf[first : first + chunk] for leaf in given)),
         )
         for (n, b), path in zip(block, np.asarray(rotations), strict=True):
             labels[n, b : b + window] = path
@@ -314,8 +343,26 @@ def rigid_window_labels(
         "cost_before": float(np.mean(np.concatenate(before))),
         "cost_after": float(np.mean(np.concatenate(after))),
         "kept": kept,
+        "start_seconds": start_seconds,
     }
     return labels.astype(np.float32), figures
+
+
+def _trajectory_starts(
+    windows: np.ndarray, inertia_tensor: jax.Array, frame_dt: float, show_progress: bool
+) -> dynamics.RigidBodyState:
+    """``(P,)`` states at the first frames of ``(P, window, 3, 3)`` encoded windows: a
+    rigid-body rollout through each (`so3jax.trajectory_fit`, ``J`` held; its time is in
+    frames, so its rate is divided by ``frame_dt``)."""
+    spec = trajectory_fit.FitSpec(fit_inertia=False, inertia_starts=1)
+    fit = trajectory_fit.fit_trajectories(
+        windows, spec, params=trajectory_fit.initial_params(windows, np.asarray(inertia_tensor)),
+        show_progress=show_progress,
+    )  # fmt: skip
+    first = jnp.asarray(windows[:, 0]) @ so3.exp(fit.params.delta)
+    return dynamics.RigidBodyState(
+        q=so3.rotation_to_quaternion(first), pi=(fit.params.omega / frame_dt) @ inertia_tensor.T
+    )
 
 
 def _settings(spec: RefitSpec, start: str, train_images: np.ndarray) -> dict:
@@ -345,9 +392,17 @@ def _read_decoder(path: pathlib.Path, variables: model.Variables) -> dict:
     return flax.serialization.from_state_dict(target, flax.serialization.msgpack_restore(path.read_bytes()))
 
 
+# Settings added after reports were first written, with the value that reports without
+# them were made under: such a report reads as made under that value.
+_ADDED_SETTINGS = {"rigid_start": "middle"}
+
+
 def _read_report(cache_dir: pathlib.Path) -> dict:
     path = cache_dir / _REPORT
-    return json.loads(path.read_text()) if path.is_file() else {}
+    report = json.loads(path.read_text()) if path.is_file() else {}
+    if "settings" in report:
+        report["settings"] = {**_ADDED_SETTINGS, **report["settings"]}
+    return report
 
 
 def refit_decoder(
@@ -472,7 +527,7 @@ def refit_decoder(
                     evaluate.forward_mode_renderer(model_spec, current), rotations, frames,
                     np.asarray(inertia.spd_from_params(variables["params"]["inertia"])),
                     window=spec.rigid_window, stride=spec.rigid_stride, fit_steps=spec.rigid_fit_steps,
-                    max_angle=spec.rigid_max_angle,
+                    max_angle=spec.rigid_max_angle, start=spec.rigid_start,
                     frame_dt=model_spec.frame_dt, solver=model_spec.solver, substeps=model_spec.rk4_substeps,
                     show_progress=show_progress,
                 )  # fmt: skip

@@ -426,9 +426,11 @@ def rollouts_from_aligned_truth(
 ) -> dict:
     """The scored frames rolled out from the aligned true state: what the state, ``J`` and the fit each cost.
 
-    A trajectory's state is taken from the aligned true rotations ``C R_true B^T`` of its
-    conditioning frames (`so3jax.model.initial_state_from_encodings` over all of them, as
-    if they were its encodings) and rolled out over the scored frames, then decoded:
+    A trajectory's state is the aligned truth at its first conditioning frame: the rotation
+    ``C R_true B^T`` and the true body rate in the latent's body frame, ``B J_true^-1
+    pi_true`` in the model's time unit, times each row's ``J`` (a rate read off the
+    rotations would be off: a fast body turns over pi in nine frames); it is rolled out
+    over the scored frames, then decoded:
     ``"truth, learned J"`` with the model's ``J``, ``"truth, true J"`` with the dataset's
     in the latent's body frame (``B J_true B^T``, scaled to the learned trace, which the
     rotations do not see); the two ``"fitted"`` rows first refine that state against the
@@ -455,16 +457,16 @@ def rollouts_from_aligned_truth(
     begin = first - evaluate.conditioning_frames(spec)
     true = np.asarray(dataset.rotations[index][:, begin:count], np.float64)
     aligned = np.einsum("ij,ntjk,lk->ntil", world, true, body).astype(np.float32)
+    momentum = np.asarray(dataset.angular_momentum[index][:, begin], np.float64)
+    rate = np.einsum("ij,jk,nk->ni", body, dataset.inverse_inertia, momentum) * dataset.dt / spec.frame_dt
     learned = np.asarray(inertia.spd_from_params(variables["params"]["inertia"]), np.float64)
     true_inertia = body @ np.linalg.inv(dataset.inverse_inertia) @ body.T
     true_inertia *= np.trace(learned) / np.trace(true_inertia)
     render = evaluate.forward_mode_renderer(spec, variables)
 
-    def one(path, frames, inertia_tensor, steps):
+    def one(path, rate, frames, inertia_tensor, steps):
         inverse = jnp.linalg.inv(inertia_tensor)
-        start = model.initial_state_from_encodings(
-            path[: first - begin], inertia_tensor, spec.frame_dt, solver=spec.solver, substeps=spec.rk4_substeps
-        )
+        start = dynamics.RigidBodyState(q=so3.rotation_to_quaternion(path[0]), pi=inertia_tensor @ rate)
         if steps:
             start = state_fit.fit_initial_state(
                 render, frames[: first - begin], start, inverse, spec.frame_dt,
@@ -488,7 +490,11 @@ def rollouts_from_aligned_truth(
         errors, angles = [], []
         for start in range(0, len(index), chunk):
             frames = np.asarray(dataset.images[index[start : start + chunk]][:, begin:count], np.float32) / 255.0
-            error, angle = batched(jnp.asarray(aligned[start : start + chunk]), jnp.asarray(frames))
+            error, angle = batched(
+                jnp.asarray(aligned[start : start + chunk]),
+                jnp.asarray(rate[start : start + chunk], jnp.float32),
+                jnp.asarray(frames),
+            )
             errors.append(np.asarray(error, np.float64))
             angles.append(np.asarray(angle, np.float64))
         errors, angles = np.concatenate(errors) * evaluate.MSE_SCALE, np.concatenate(angles)

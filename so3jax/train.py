@@ -292,6 +292,11 @@ def decoder_refit_spec_from_config(config: ml_collections.ConfigDict) -> decoder
     if not (isinstance(angle, int | float) and not isinstance(angle, bool) and 0 < angle <= math.pi):
         raise ValueError(f"config.decoder_refit.rigid_max_angle must be in (0, pi] radians, got {angle!r}")
     values["rigid_max_angle"] = float(angle)
+    start = fields.get("rigid_start", defaults.rigid_start)
+    if start not in decoder_refit.RIGID_STARTS:
+        choices = " or ".join(repr(name) for name in decoder_refit.RIGID_STARTS)
+        raise ValueError(f"config.decoder_refit.rigid_start must be {choices}, got {start!r}")
+    values["rigid_start"] = start
     if values["steps"] == 0 and values["rigid_rounds"] == 0:
         return None
     return decoder_refit.RefitSpec(**values)

@@ -237,6 +237,7 @@ def test_a_run_refits_its_decoder_and_evaluation_restores_it(tiny_dataset, tmp_p
         ("rigid_learning_rate", 0.0, "config.decoder_refit.rigid_learning_rate must be finite and positive, got 0.0"),
         ("rigid_max_angle", 4.0, "config.decoder_refit.rigid_max_angle must be in (0, pi] radians, got 4.0"),
         ("rigid_max_angle", 0, "config.decoder_refit.rigid_max_angle must be in (0, pi] radians, got 0"),
+        ("rigid_start", "ends", "config.decoder_refit.rigid_start must be 'middle' or 'trajectory', got 'ends'"),
     ],
 )
 def test_bad_refit_settings_are_named_before_work_starts(field, value, message):
@@ -245,3 +246,17 @@ def test_bad_refit_settings_are_named_before_work_starts(field, value, message):
         config.decoder_refit[field] = value
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(".", r"\.")):
         train.validate_config(config)
+
+
+def test_a_refit_recorded_before_the_window_start_was_a_setting_reads_as_the_middle_start(tmp_path):
+    # Reports written before ``rigid_start`` existed were made from the middle encodings: a
+    # finished refit of such a run is still the refit of the same settings, not redone.
+    spec = decoder_refit.RefitSpec(steps=2, rigid_rounds=1)
+    settings = decoder_refit._settings(spec, "a fingerprint", np.zeros((1, 6, 4, 4, 3), np.uint8))
+    recorded = {name: value for name, value in settings.items() if name != "rigid_start"}
+    (tmp_path / "report.json").write_text(json.dumps({"settings": recorded}))
+    assert decoder_refit._read_report(tmp_path)["settings"] == settings
+    trajectory = decoder_refit._settings(
+        dataclasses.replace(spec, rigid_start="trajectory"), "a fingerprint", np.zeros((1, 6, 4, 4, 3), np.uint8)
+    )
+    assert decoder_refit._read_report(tmp_path)["settings"] != trajectory

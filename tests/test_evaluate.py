@@ -576,11 +576,12 @@ def test_the_rollout_from_the_aligned_true_state_with_the_true_j_is_the_aligned_
         spec, variables, dataset, index, result["latent"]["alignment"], protocol, fit_steps=1
     )
     assert tuple(rows) == report.ORACLE_ROWS
-    # The paper's two-frame state takes the rate at the interval's middle: ~2e-3 rad at step 3.
+    # The state is the true one (the rotation and the dataset's momentum), so the true-J row
+    # is off the truth by RK4's and float32's error alone (~1e-4 rad over the window).
     true_j, learned_j = (
         rows["truth, true J"]["angle_rad_per_step_mean"],
         rows["truth, learned J"]["angle_rad_per_step_mean"],
     )
-    assert max(true_j) < 4e-3 and learned_j[-1] > 2 * true_j[-1]  # the untrained J turns the path away
+    assert max(true_j) < 1e-3 and learned_j[-1] > 2 * true_j[-1]  # the untrained J turns the path away
     at_truth = result["latent"]["alignment"]["decoder_at_aligned_truth"]["mean"]
     assert rows["truth, true J"]["mean"] == pytest.approx(at_truth, rel=0.02)

@@ -343,3 +343,33 @@ def test_a_window_that_turns_further_than_a_half_turn_still_recovers_a_fast_top(
     )  # fmt: skip
     error = np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(labels, -1, -2) @ truth)))
     assert figures["windows"] == 1 and error.max() < 5e-3
+
+
+def test_a_whole_trajectory_window_started_from_the_fit_through_its_encodings_recovers_every_top():
+    # Windows of 48 frames at 0.3 rad a frame, encodings 0.1 rad off: the five middle
+    # encodings' rate, carried 24 frames to a window's ends, leaves the pixel fit's basin
+    # for one of the four tops; the rigid-body rollout through all 48 encodings does not.
+    rng = np.random.default_rng(6)
+    truth = []
+    for seed in range(4):
+        q0 = ScipyRotation.random(random_state=20 + seed).as_quat(scalar_first=True)
+        direction = rng.normal(size=3)
+        pi0 = np.linalg.solve(INVERSE_INERTIA, 0.3 * direction / np.linalg.norm(direction))
+        truth.append(reference_solution(q0, pi0, INVERSE_INERTIA, np.arange(48.0))[0])
+    truth = np.asarray(truth)
+    noise = ScipyRotation.from_rotvec(rng.normal(size=(4 * 48, 3)) * 0.1 / np.sqrt(3)).as_matrix()
+    frames_float = np.asarray(render(jnp.asarray(truth.reshape(-1, 3, 3))))
+    peak = float(frames_float.max())
+    frames = np.round(frames_float / peak * 255).astype(np.uint8).reshape(4, 48, 16, 16, 3)
+
+    def worst(start):
+        labels, figures = decoder_refit.rigid_window_labels(
+            lambda rotations: render(rotations) / peak, truth @ noise.reshape(4, 48, 3, 3), frames,
+            np.linalg.inv(INVERSE_INERTIA), window=48, stride=4, fit_steps=4, substeps=8, start=start,
+        )  # fmt: skip
+        assert figures["windows"] == 4
+        return np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(labels, -1, -2) @ truth))).max(axis=1)
+
+    middle, whole = worst("middle"), worst("trajectory")
+    assert np.sum(middle > 0.3) == 1 and np.sum(middle < 2e-3) == 3
+    assert whole.max() < 2e-3
