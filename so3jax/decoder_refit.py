@@ -239,6 +239,7 @@ def rigid_window_labels(
     fit_steps: int,
     max_angle: float = np.pi,
     start: str = "middle",
+    starts: dynamics.RigidBodyState | None = None,
     frame_dt: float = 1.0,
     solver: dynamics.SolverName = "rk4",
     substeps: int = 1,
@@ -261,6 +262,8 @@ def rigid_window_labels(
       start: each window's state before its pixel fit: from its five middle encodings
         (``"middle"``) or from a rigid-body rollout fitted through all of its encodings
         (``"trajectory"``, `so3jax.trajectory_fit` with ``J`` held).
+      starts: with ``"trajectory"``, those rollouts' states if already made
+        (`trajectory_starts` of the same encodings, ``J`` and window): a later round's.
       frame_dt: time between frames.
       solver: `so3jax.dynamics.rollout` solver.
       substeps: RK4 steps a frame.
@@ -284,7 +287,7 @@ def rigid_window_labels(
         raise ValueError(f"the windows need at least {STATE_FRAMES} frames, got trajectories of {length}")
     if start not in RIGID_STARTS:
         raise ValueError(f"start must be one of {RIGID_STARTS}, got {start!r}")
-    starts = window_starts(length, window)
+    firsts = window_starts(length, window)
     inertia_tensor = jnp.asarray(inertia_tensor, jnp.float32)
     inverse_inertia = jnp.linalg.inv(inertia_tensor)
     symmetries = state_fit.inertia_symmetries(inertia_tensor)
@@ -314,12 +317,16 @@ def rigid_window_labels(
         return jnp.where(keep, window_encodings, rotations), fit.initial_cost, fit.cost, keep
 
     fit_chunk = jax.jit(jax.vmap(one))
-    pairs = [(n, begin) for n in range(count) for begin in starts]
+    pairs = [(n, begin) for n in range(count) for begin in firsts]
     given, tick = None, time.perf_counter()
     if start == "trajectory":
-        given = _trajectory_starts(
-            np.stack([encodings[n, b : b + window] for n, b in pairs]), inertia_tensor, frame_dt, show_progress
-        )
+        given = starts
+        if given is None:
+            given = trajectory_starts(
+                encodings, inertia_tensor, window=window, frame_dt=frame_dt, show_progress=show_progress
+            )
+        if given.q.shape != (len(pairs), 4):
+            raise ValueError(f"starts hold {given.q.shape[0]} windows' states, the windows are {len(pairs)}")
     start_seconds = round(time.perf_counter() - tick, 1)
     labels = np.array(encodings)
     before, after, kept = [], [], 0
@@ -348,12 +355,34 @@ def rigid_window_labels(
     return labels.astype(np.float32), figures
 
 
-def _trajectory_starts(
-    windows: np.ndarray, inertia_tensor: jax.Array, frame_dt: float, show_progress: bool
+def trajectory_starts(
+    encodings: np.ndarray,
+    inertia_tensor: np.ndarray,
+    *,
+    window: int,
+    frame_dt: float = 1.0,
+    show_progress: bool = False,
 ) -> dynamics.RigidBodyState:
-    """``(P,)`` states at the first frames of ``(P, window, 3, 3)`` encoded windows: a
-    rigid-body rollout through each (`so3jax.trajectory_fit`, ``J`` held; its time is in
-    frames, so its rate is divided by ``frame_dt``)."""
+    """The ``"trajectory"`` starts of `rigid_window_labels`' windows, in its order.
+
+    Args:
+      encodings: ``(N, T, 3, 3)`` the frames' encoded rotations.
+      inertia_tensor: ``(3, 3)`` ``J``, held.
+      window: frames a window (clipped to ``T``).
+      frame_dt: time between frames.
+      show_progress: progress bar.
+
+    Returns:
+      ``(P,)`` states at each window's first frame, ``P`` the windows (trajectory by
+      trajectory, `window_starts` within each): a rigid-body rollout through the window's
+      encodings (`so3jax.trajectory_fit`, ``J`` held; its time is in frames, so its rate
+      is divided by ``frame_dt``).
+    """
+    encodings = np.asarray(encodings, np.float32)
+    length = encodings.shape[1]
+    window = min(window, length)
+    windows = np.stack([e[b : b + window] for e in encodings for b in window_starts(length, window)])
+    inertia_tensor = jnp.asarray(inertia_tensor, jnp.float32)
     spec = trajectory_fit.FitSpec(fit_inertia=False, inertia_starts=1)
     fit = trajectory_fit.fit_trajectories(
         windows, spec, params=trajectory_fit.initial_params(windows, np.asarray(inertia_tensor)),
@@ -509,6 +538,7 @@ def refit_decoder(
         (spec.steps + index * spec.rigid_steps, spec.rigid_steps, spec.rigid_learning_rate, index)
         for index in range(spec.rigid_rounds)
     ]
+    starts = None  # the rounds' "trajectory" starts: the encodings are the same every round
     for begin, length, peak, round_index in phases:
         if done >= begin + length:
             continue
@@ -523,14 +553,22 @@ def refit_decoder(
             else:
                 round_tick = time.perf_counter()
                 current = _with_decoder(variables, jax.device_get(params), jax.device_get(stats))
+                start_seconds = 0.0
+                if spec.rigid_start == "trajectory" and starts is None:
+                    starts = trajectory_starts(
+                        rotations, inertia.spd_from_params(variables["params"]["inertia"]),
+                        window=spec.rigid_window, frame_dt=model_spec.frame_dt, show_progress=show_progress,
+                    )  # fmt: skip
+                    start_seconds = round(time.perf_counter() - round_tick, 1)
                 inputs, round_figures = rigid_window_labels(
                     evaluate.forward_mode_renderer(model_spec, current), rotations, frames,
                     np.asarray(inertia.spd_from_params(variables["params"]["inertia"])),
                     window=spec.rigid_window, stride=spec.rigid_stride, fit_steps=spec.rigid_fit_steps,
-                    max_angle=spec.rigid_max_angle, start=spec.rigid_start,
+                    max_angle=spec.rigid_max_angle, start=spec.rigid_start, starts=starts,
                     frame_dt=model_spec.frame_dt, solver=model_spec.solver, substeps=model_spec.rk4_substeps,
                     show_progress=show_progress,
                 )  # fmt: skip
+                round_figures["start_seconds"] = start_seconds  # 0: made by an earlier round
                 round_figures["fit_seconds"] = round(time.perf_counter() - round_tick, 1)
                 rounds = [*rounds[:round_index], round_figures]
                 if write:

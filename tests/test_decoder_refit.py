@@ -260,3 +260,29 @@ def test_a_refit_recorded_before_the_window_start_was_a_setting_reads_as_the_mid
         dataclasses.replace(spec, rigid_start="trajectory"), "a fingerprint", np.zeros((1, 6, 4, 4, 3), np.uint8)
     )
     assert decoder_refit._read_report(tmp_path)["settings"] != trajectory
+
+
+def test_whole_trajectory_rounds_make_their_starts_once_and_a_continuation_makes_them_again_to_the_same_result(
+    start, tmp_path
+):
+    spec, variables, frames = start
+    refit = decoder_refit.RefitSpec(
+        steps=2, batch=4, learning_rate=3e-3, checkpoint_every=2, rigid_rounds=2, rigid_steps=2,
+        rigid_window=100, rigid_stride=2, rigid_fit_steps=1, rigid_max_angle=np.pi, rigid_start="trajectory",
+    )  # fmt: skip
+    key = jax.random.key(2)
+    straight, figures = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=key, cache_dir=tmp_path / "straight", show_progress=False
+    )
+    first, second = figures["rigid_rounds"]
+    assert first["windows"] == second["windows"] == len(frames)  # one window a trajectory
+    assert first["start_seconds"] > 0 and second["start_seconds"] == 0  # made once, then passed on
+    decoder_refit.refit_decoder(
+        dataclasses.replace(refit, rigid_rounds=1), spec, variables, frames, key=key,
+        cache_dir=tmp_path / "continued", show_progress=False,
+    )  # fmt: skip
+    continued, continued_figures = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=key, cache_dir=tmp_path / "continued", show_progress=False
+    )
+    assert continued_figures["rigid_rounds"][1]["start_seconds"] > 0  # a new call (a new process) makes them again
+    assert _leaves_equal(continued, straight)

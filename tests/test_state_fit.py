@@ -362,14 +362,24 @@ def test_a_whole_trajectory_window_started_from_the_fit_through_its_encodings_re
     peak = float(frames_float.max())
     frames = np.round(frames_float / peak * 255).astype(np.uint8).reshape(4, 48, 16, 16, 3)
 
-    def worst(start):
+    encodings, inertia_tensor = truth @ noise.reshape(4, 48, 3, 3), np.linalg.inv(INVERSE_INERTIA)
+
+    def labelled(start, starts=None):
         labels, figures = decoder_refit.rigid_window_labels(
-            lambda rotations: render(rotations) / peak, truth @ noise.reshape(4, 48, 3, 3), frames,
-            np.linalg.inv(INVERSE_INERTIA), window=48, stride=4, fit_steps=4, substeps=8, start=start,
+            lambda rotations: render(rotations) / peak, encodings, frames, inertia_tensor,
+            window=48, stride=4, fit_steps=4, substeps=8, start=start, starts=starts,
         )  # fmt: skip
         assert figures["windows"] == 4
+        return labels
+
+    def worst(labels):
         return np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(labels, -1, -2) @ truth))).max(axis=1)
 
-    middle, whole = worst("middle"), worst("trajectory")
+    middle, whole = worst(labelled("middle")), labelled("trajectory")
     assert np.sum(middle > 0.3) == 1 and np.sum(middle < 2e-3) == 3
-    assert whole.max() < 2e-3
+    assert worst(whole).max() < 2e-3
+    # A later round reuses the rollouts through the same encodings: the same labels.
+    starts = decoder_refit.trajectory_starts(encodings, inertia_tensor, window=48)
+    np.testing.assert_array_equal(labelled("trajectory", starts), whole)
+    with pytest.raises(ValueError, match="starts hold 3 windows' states, the windows are 4"):
+        labelled("trajectory", jax.tree.map(lambda leaf: leaf[:3], starts))
