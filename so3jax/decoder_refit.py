@@ -47,7 +47,7 @@ round's labels are nearer the rigid-body motion the frames show than the encodin
 and the decoder moves with them (bundle adjustment, alternated). The longer the window, the
 less of the bias its six numbers can follow; but the five middle encodings' rate, carried
 to the ends of a long window, leaves the pixel fit's basin (the custom box's windows of 96
-frames: a tenth of their frames ended over 0.17 rad off), which the fit through every
+frames: a tenth of their frames ended over 0.16 rad off), which the fit through every
 encoding does not. Each round's labels are cached
 (``rigid_K.npz``, K from 0) before its first step, so a resumed refit continues the same round.
 """
@@ -274,9 +274,8 @@ def rigid_window_labels(
       ``(labels, figures)``: ``(N, T, 3, 3)`` float32 rotations of the fitted windows (a
       frame in two windows takes the later's), and ``{"windows", "cost_before",
       "cost_after"}``, the mean squared pixel error summed over a window's fitted frames
-      at its start and after its fit, ``"kept"``, the windows that kept their
-      encodings (``max_angle``), and ``"start_seconds"``, the time of the rollouts
-      through the encodings (0 for the middle start).
+      at its start and after its fit, and ``"kept"``, the windows that kept their
+      encodings (``max_angle``).
     """
     encodings = np.asarray(encodings, np.float32)
     count, length = encodings.shape[:2]
@@ -318,7 +317,7 @@ def rigid_window_labels(
 
     fit_chunk = jax.jit(jax.vmap(one))
     pairs = [(n, begin) for n in range(count) for begin in firsts]
-    given, tick = None, time.perf_counter()
+    given = None
     if start == "trajectory":
         given = starts
         if given is None:
@@ -327,7 +326,6 @@ def rigid_window_labels(
             )
         if given.q.shape != (len(pairs), 4):
             raise ValueError(f"starts hold {given.q.shape[0]} windows' states, the windows are {len(pairs)}")
-    start_seconds = round(time.perf_counter() - tick, 1)
     labels = np.array(encodings)
     before, after, kept = [], [], 0
     progress = tqdm(total=len(pairs), desc="rigid-body windows", unit="window", disable=not show_progress)
@@ -350,7 +348,6 @@ def rigid_window_labels(
         "cost_before": float(np.mean(np.concatenate(before))),
         "cost_after": float(np.mean(np.concatenate(after))),
         "kept": kept,
-        "start_seconds": start_seconds,
     }
     return labels.astype(np.float32), figures
 
@@ -553,16 +550,16 @@ def refit_decoder(
             else:
                 round_tick = time.perf_counter()
                 current = _with_decoder(variables, jax.device_get(params), jax.device_get(stats))
+                inertia_tensor = np.asarray(inertia.spd_from_params(variables["params"]["inertia"]))
                 start_seconds = 0.0
                 if spec.rigid_start == "trajectory" and starts is None:
                     starts = trajectory_starts(
-                        rotations, inertia.spd_from_params(variables["params"]["inertia"]),
+                        rotations, inertia_tensor,
                         window=spec.rigid_window, frame_dt=model_spec.frame_dt, show_progress=show_progress,
                     )  # fmt: skip
                     start_seconds = round(time.perf_counter() - round_tick, 1)
                 inputs, round_figures = rigid_window_labels(
-                    evaluate.forward_mode_renderer(model_spec, current), rotations, frames,
-                    np.asarray(inertia.spd_from_params(variables["params"]["inertia"])),
+                    evaluate.forward_mode_renderer(model_spec, current), rotations, frames, inertia_tensor,
                     window=spec.rigid_window, stride=spec.rigid_stride, fit_steps=spec.rigid_fit_steps,
                     max_angle=spec.rigid_max_angle, start=spec.rigid_start, starts=starts,
                     frame_dt=model_spec.frame_dt, solver=model_spec.solver, substeps=model_spec.rk4_substeps,
