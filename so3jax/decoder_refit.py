@@ -33,7 +33,9 @@ the trajectory's end, overlapping its neighbour), takes each window's state from
 encodings at its middle (`so3jax.state_fit.agree_by_symmetries`, then
 `so3jax.model.initial_state_from_encodings`, rolled back to its first frame) or, with
 ``rigid_start = "trajectory"``, from a rigid-body rollout fitted through all of its
-encodings (`so3jax.trajectory_fit`, a Cauchy loss, ``J`` held at the model's), refines it
+encodings (`so3jax.trajectory_fit`, a Cauchy loss, ``J`` held at the model's) or, with
+``rigid_start = "labels"``, from the pose-first stage's last labels, rigid-body paths with
+the model's ``J`` that the encoder was regressed onto (`label_starts`), refines it
 against the pixels of every ``rigid_stride``-th of its frames through the current decoder
 (``rigid_fit_steps`` iterations of `so3jax.state_fit.fit_initial_state`, ``J`` the
 model's), and trains the decoder ``rigid_steps`` steps (peak ``rigid_learning_rate``) on
@@ -48,7 +50,7 @@ and the decoder moves with them (bundle adjustment, alternated). The longer the 
 less of the bias its six numbers can follow; but the five middle encodings' rate, carried
 to the ends of a long window, leaves the pixel fit's basin (the custom box's windows of 96
 frames: a tenth of their frames ended over 0.16 rad off), which the fit through every
-encoding does not. Each round's labels are cached
+encoding does not, and nor does the labels' path, at a small part of its cost. Each round's labels are cached
 (``rigid_K.npz``, K from 0) before its first step, so a resumed refit continues the same round.
 """
 
@@ -73,7 +75,8 @@ _ENCODINGS, _STATE, _DECODER, _REPORT = "encodings.npz", "state.msgpack", "decod
 _FIGURES = ("steps", "seconds", "mse", "start", "decoder")  # a finished refit's entries of report.json
 _ROUNDS = "rigid_rounds"  # and, with rigid-body rounds, each round's figures
 STATE_FRAMES = 5  # encodings at a window's middle that its start is taken from
-RIGID_STARTS = ("middle", "trajectory")  # where a window's state starts (module docstring)
+RIGID_STARTS = ("middle", "trajectory", "labels")  # where a window's state starts (module docstring)
+LABEL_FIT_STRIDE, LABEL_FIT_STEPS = 4, 6  # `label_starts`' fit to the labels' rotations
 
 
 def _rigid_labels_path(cache_dir: pathlib.Path, index: int) -> pathlib.Path:
@@ -260,10 +263,12 @@ def rigid_window_labels(
       max_angle: a window whose fitted path is further than this (radians, the median over
         its frames) from its encodings keeps its encodings: a fit that left the basin.
       start: each window's state before its pixel fit: from its five middle encodings
-        (``"middle"``) or from a rigid-body rollout fitted through all of its encodings
-        (``"trajectory"``, `so3jax.trajectory_fit` with ``J`` held).
+        (``"middle"``), from a rigid-body rollout fitted through all of its encodings
+        (``"trajectory"``, `so3jax.trajectory_fit` with ``J`` held), or from given
+        rigid-body paths (``"labels"``, `label_starts`).
       starts: with ``"trajectory"``, those rollouts' states if already made
-        (`trajectory_starts` of the same encodings, ``J`` and window): a later round's.
+        (`trajectory_starts` of the same encodings, ``J`` and window): a later round's;
+        with ``"labels"``, the windows' states (`label_starts`), required.
       frame_dt: time between frames.
       solver: `so3jax.dynamics.rollout` solver.
       substeps: RK4 steps a frame.
@@ -318,7 +323,9 @@ def rigid_window_labels(
     fit_chunk = jax.jit(jax.vmap(one))
     pairs = [(n, begin) for n in range(count) for begin in firsts]
     given = None
-    if start == "trajectory":
+    if start == "labels" and starts is None:
+        raise ValueError("start 'labels' needs the windows' states (label_starts)")
+    if start != "middle":
         given = starts
         if given is None:
             given = trajectory_starts(
@@ -391,6 +398,78 @@ def trajectory_starts(
     )
 
 
+def label_starts(
+    labels: np.ndarray,
+    encodings: np.ndarray,
+    inertia_tensor: np.ndarray,
+    *,
+    window: int,
+    frame_dt: float = 1.0,
+    solver: dynamics.SolverName = "rk4",
+    substeps: int = 1,
+    show_progress: bool = False,
+) -> dynamics.RigidBodyState:
+    """The ``"labels"`` starts of `rigid_window_labels`' windows, in its order.
+
+    The pose-first stage's last labels (`so3jax.pose_init.final_labels`) are rigid-body
+    rollouts with the model's ``J`` (the fine-tuning holds it), which the encoder was
+    regressed onto: a window started on its labels' path starts its pixel fit on a
+    rigid-body path near its encodings, at a small part of `trajectory_starts`' cost. The
+    state at a window's first frame is the line through the five labels at its middle
+    (`so3jax.model.initial_state_from_encodings`, rolled back), then `LABEL_FIT_STEPS`
+    Levenberg-Marquardt iterations of `so3jax.state_fit.fit_initial_state` against every
+    `LABEL_FIT_STRIDE`-th label's rotation matrix (the "frames" the rotations themselves).
+    The line alone is not enough for a fast body: on four Euler tops at 0.3 rad a frame its
+    path was up to 0.28 rad off the labels 24 frames from the middle, where the iterations
+    retrace them to 6e-6 rad (`tests/test_state_fit.py`). No symmetry check is needed: one
+    rollout's frames agree. The trajectories past the labels' (a label stage over fewer
+    trajectories) start from `trajectory_starts`.
+
+    Args:
+      labels: ``(L, T, 3, 3)`` rigid-body paths of the first ``L <= N`` trajectories, frame
+        for frame with ``encodings``.
+      encodings: ``(N, T, 3, 3)`` the frames' encoded rotations.
+      inertia_tensor: ``(3, 3)`` ``J`` of the paths.
+      window: frames a window (clipped to ``T``).
+      frame_dt: time between frames.
+      solver: `so3jax.dynamics.rollout` solver of the roll back.
+      substeps: RK4 steps a frame.
+      show_progress: progress bar of `trajectory_starts`.
+
+    Returns:
+      ``(P,)`` states at each window's first frame, trajectory by trajectory.
+    """
+    labels = np.asarray(labels, np.float32)
+    encodings = np.asarray(encodings, np.float32)
+    count, length = encodings.shape[:2]
+    if labels.ndim != 4 or labels.shape[0] > count or labels.shape[1:] != encodings.shape[1:]:
+        raise ValueError(f"labels {labels.shape} must be (L, T, 3, 3) for L <= N with the encodings' {encodings.shape}")
+    window = min(window, length)
+    middle = (window - STATE_FRAMES) // 2
+    firsts = window_starts(length, window)
+    centres = np.stack([path[b + middle : b + middle + STATE_FRAMES] for path in labels for b in firsts])
+    paths = np.stack([path[b : b + window : LABEL_FIT_STRIDE] for path in labels for b in firsts])
+    inertia_tensor = jnp.asarray(inertia_tensor, jnp.float32)
+    inverse_inertia = jnp.linalg.inv(inertia_tensor)
+
+    def one(centre, path):
+        line = model.initial_state_from_encodings(
+            centre, inertia_tensor, frame_dt, solver=solver, substeps=substeps, frames_before=middle
+        )
+        return state_fit.fit_initial_state(
+            lambda rotations: rotations[..., None], path[..., None], line, inverse_inertia,
+            frame_dt * LABEL_FIT_STRIDE, steps=LABEL_FIT_STEPS, solver=solver, substeps=substeps * LABEL_FIT_STRIDE,
+        ).state  # fmt: skip
+
+    state = jax.jit(jax.vmap(one))(jnp.asarray(centres), jnp.asarray(paths))
+    if len(labels) < count:
+        rest = trajectory_starts(
+            encodings[len(labels) :], inertia_tensor, window=window, frame_dt=frame_dt, show_progress=show_progress
+        )
+        state = jax.tree.map(lambda head, tail: jnp.concatenate([head, tail]), state, rest)
+    return state
+
+
 def _settings(spec: RefitSpec, start: str, train_images: np.ndarray) -> dict:
     return {**dataclasses.asdict(spec), "start": start, "train_shape": list(train_images.shape)}
 
@@ -439,6 +518,7 @@ def refit_decoder(
     *,
     key: jax.Array,
     cache_dir: pathlib.Path,
+    labels: np.ndarray | None = None,
     write: bool = True,
     show_progress: bool = True,
     log: Callable[[str], None] = print,
@@ -452,6 +532,9 @@ def refit_decoder(
       train_images: ``(N, T, H, W, 3)`` uint8 frames of the training split.
       key: PRNG key; step ``i`` draws its frames with ``fold_in(key, i)``.
       cache_dir: the stage's directory.
+      labels: ``(L, T, 3, 3)`` rigid-body paths of the first ``L`` training trajectories,
+        all ``T`` frames (`so3jax.pose_init.final_labels`): the windows' starts with
+        ``spec.rigid_start = "labels"`` (`label_starts`), required there.
       write: write the cache (False on all but one process of a multi-process run: each
         computes the same, one writes).
       show_progress: progress bar.
@@ -463,6 +546,8 @@ def refit_decoder(
       steps' mean MSE, the fingerprints of the start and the result).
     """
     cache_dir = pathlib.Path(cache_dir)
+    if spec.rigid_rounds and spec.rigid_start == "labels" and labels is None:
+        raise ValueError("RefitSpec.rigid_start 'labels' needs the pose-first stage's labels (labels=None)")
     variables = jax.tree.map(np.asarray, jax.device_get(variables))
     settings = _settings(spec, fingerprint(variables), train_images)
     report = _read_report(cache_dir)
@@ -535,7 +620,7 @@ def refit_decoder(
         (spec.steps + index * spec.rigid_steps, spec.rigid_steps, spec.rigid_learning_rate, index)
         for index in range(spec.rigid_rounds)
     ]
-    starts = None  # the rounds' "trajectory" starts: the encodings are the same every round
+    starts = None  # the rounds' windows' starts: the encodings are the same every round
     for begin, length, peak, round_index in phases:
         if done >= begin + length:
             continue
@@ -556,6 +641,13 @@ def refit_decoder(
                     starts = trajectory_starts(
                         rotations, inertia_tensor,
                         window=spec.rigid_window, frame_dt=model_spec.frame_dt, show_progress=show_progress,
+                    )  # fmt: skip
+                    start_seconds = round(time.perf_counter() - round_tick, 1)
+                if spec.rigid_start == "labels" and starts is None:
+                    starts = label_starts(
+                        np.asarray(labels)[:, context:], rotations, inertia_tensor, window=spec.rigid_window,
+                        frame_dt=model_spec.frame_dt, solver=model_spec.solver, substeps=model_spec.rk4_substeps,
+                        show_progress=show_progress,
                     )  # fmt: skip
                     start_seconds = round(time.perf_counter() - round_tick, 1)
                 inputs, round_figures = rigid_window_labels(

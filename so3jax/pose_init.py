@@ -121,6 +121,18 @@ def body_from_arrays(arrays, prefix: str = "body_") -> splats.SplatBody:
     return splats.SplatBody(*(jnp.asarray(arrays[prefix + name]) for name in splats.SplatBody._fields))
 
 
+def final_labels(spec: PoseInitSpec, cache_dir: pathlib.Path) -> np.ndarray | None:
+    """The last labels `run_pose_init` trained the encoder on, from its cache.
+
+    ``(L, T, 3, 3)`` float32 rotations of the first ``L`` training trajectories (all ``T``
+    frames): the relabel stage's (``relabel.npz``) when ``spec.relabel_rounds > 0``, else the
+    label stage's (``label.npz``). Each is a rigid-body rollout with the ``J`` the model
+    starts from. None when that stage's cache is missing.
+    """
+    stored = _load_arrays(pathlib.Path(cache_dir) / ("relabel.npz" if spec.relabel_rounds > 0 else "label.npz"))
+    return None if stored is None else np.asarray(stored["rotations"], np.float32)
+
+
 def stage_settings(spec: PoseInitSpec, train_images: np.ndarray, *, encoder_context: int = 1) -> dict[str, dict]:
     """``{stage: settings}``: what each stage's cached result depends on, JSON-ready.
 

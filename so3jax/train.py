@@ -187,7 +187,13 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             raise ValueError(
                 f"config.pose_init.smoothness_weight must be finite and non-negative, got {config.pose_init.smoothness_weight!r}"
             )
-    decoder_refit_spec_from_config(config)  # its own fields' checks
+    refit = decoder_refit_spec_from_config(config)  # its own fields' checks
+    pose_first = config.get("pose_init") is not None and bool(config.pose_init.enabled)
+    if refit is not None and refit.rigid_rounds and refit.rigid_start == "labels" and not pose_first:
+        raise ValueError(
+            "config.decoder_refit.rigid_start='labels' starts the windows from the pose-first stage's labels, "
+            "which needs config.pose_init.enabled; use 'middle' or 'trajectory' without it"
+        )
     size_problem = networks.image_size_problem(config.dataset.generation.image_size, config.model.decoder_kind)
     if size_problem:
         raise ValueError(
@@ -294,7 +300,8 @@ def decoder_refit_spec_from_config(config: ml_collections.ConfigDict) -> decoder
     values["rigid_max_angle"] = float(angle)
     start = fields.get("rigid_start", defaults.rigid_start)
     if start not in decoder_refit.RIGID_STARTS:
-        choices = " or ".join(repr(name) for name in decoder_refit.RIGID_STARTS)
+        *others, last = (repr(name) for name in decoder_refit.RIGID_STARTS)
+        choices = f"{', '.join(others)} or {last}"
         raise ValueError(f"config.decoder_refit.rigid_start must be {choices}, got {start!r}")
     values["rigid_start"] = start
     if values["steps"] == 0 and values["rigid_rounds"] == 0:
@@ -441,10 +448,18 @@ def train_and_evaluate(
         state = _train(spec, recipe, loop, order, dataset, splits, workdir, notify, initial_variables=initial_variables)
         refit = decoder_refit_spec_from_config(config)
         if refit is not None:
+            labels = None
+            if refit.rigid_rounds and refit.rigid_start == "labels":
+                labels = pose_init.final_labels(pose_init_spec_from_config(config), workdir / POSE_INIT_DIR)
+                if labels is None:
+                    raise ValueError(
+                        f"config.decoder_refit.rigid_start='labels' starts the windows from the pose-first "
+                        f"stage's labels, but {workdir / POSE_INIT_DIR} holds none"
+                    )
             variables, _ = decoder_refit.refit_decoder(
                 refit, spec, {"params": state.params, "batch_stats": state.batch_stats}, dataset.images[splits["train"]],
                 key=jax.random.fold_in(jax.random.key(config.seed), 2), cache_dir=workdir / decoder_refit.REFIT_DIR,
-                write=is_chief, show_progress=is_chief, log=logging.warning if is_chief else (lambda line: None),
+                labels=labels, write=is_chief, show_progress=is_chief, log=logging.warning if is_chief else (lambda line: None),
             )  # fmt: skip
             state = state.replace(params=variables["params"], batch_stats=variables["batch_stats"])
         if is_chief:

@@ -11,7 +11,8 @@ import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 from experiments.configs import test as test_config
-from so3jax import atomic, data, decoder_refit, evaluate, inertia, model, pose_init, report, train
+from so3jax import atomic, data, decoder_refit, evaluate, inertia, model, pose_init, report, so3, train
+from tests.test_dynamics import reference_solution
 
 
 @pytest.fixture(scope="module")
@@ -237,7 +238,11 @@ def test_a_run_refits_its_decoder_and_evaluation_restores_it(tiny_dataset, tmp_p
         ("rigid_learning_rate", 0.0, "config.decoder_refit.rigid_learning_rate must be finite and positive, got 0.0"),
         ("rigid_max_angle", 4.0, "config.decoder_refit.rigid_max_angle must be in (0, pi] radians, got 4.0"),
         ("rigid_max_angle", 0, "config.decoder_refit.rigid_max_angle must be in (0, pi] radians, got 0"),
-        ("rigid_start", "ends", "config.decoder_refit.rigid_start must be 'middle' or 'trajectory', got 'ends'"),
+        (
+            "rigid_start",
+            "ends",
+            "config.decoder_refit.rigid_start must be 'middle', 'trajectory' or 'labels', got 'ends'",
+        ),
     ],
 )
 def test_bad_refit_settings_are_named_before_work_starts(field, value, message):
@@ -286,3 +291,53 @@ def test_whole_trajectory_rounds_make_their_starts_once_and_a_continuation_makes
     )
     assert continued_figures["rigid_rounds"][1]["start_seconds"] > 0  # a new call (a new process) makes them again
     assert _leaves_equal(continued, straight)
+
+
+def test_a_round_started_from_labels_fits_its_windows_from_the_labels_paths(start, tmp_path, monkeypatch):
+    # With no pixel iterations a window's labels are its start's rollout: from rigid-body
+    # labels (scipy's float64 paths with the model's J), those paths themselves.
+    spec, variables, frames = start
+    context = spec.context_frames
+    inertia_tensor = np.asarray(inertia.spd_from_params(variables["params"]["inertia"]), np.float64)
+    rng = np.random.default_rng(3)
+    labels = np.stack([
+        reference_solution(
+            ScipyRotation.random(random_state=seed).as_quat(scalar_first=True),
+            inertia_tensor @ (0.2 * rng.normal(size=3)), np.linalg.inv(inertia_tensor),
+            spec.frame_dt * np.arange(frames.shape[1]),
+        )[0]
+        for seed in range(len(frames))
+    ])  # fmt: skip
+    refit = decoder_refit.RefitSpec(
+        steps=2, batch=4, learning_rate=3e-3, checkpoint_every=2, rigid_rounds=1, rigid_steps=2,
+        rigid_window=100, rigid_fit_steps=0, rigid_max_angle=np.pi, rigid_start="labels",
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="rigid_start 'labels' needs the pose-first stage's labels"):
+        decoder_refit.refit_decoder(refit, spec, variables, frames, key=jax.random.key(2), cache_dir=tmp_path / "none")
+    trained_on = []
+    real_make = decoder_refit.make_refit_step
+
+    def recording(phase, model_spec, variables, frames, inputs):
+        trained_on.append(np.asarray(inputs))
+        return real_make(phase, model_spec, variables, frames, inputs)
+
+    monkeypatch.setattr(decoder_refit, "make_refit_step", recording)
+    _, figures = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=jax.random.key(2), cache_dir=tmp_path / "labels", labels=labels,
+        show_progress=False,
+    )  # fmt: skip
+    assert figures["rigid_rounds"][0]["windows"] == len(frames)
+    encoded, round_labels = trained_on
+    angles = so3.rotation_angle(jnp.asarray(np.swapaxes(round_labels, -1, -2) @ labels[:, context:], jnp.float32))
+    assert float(jnp.max(angles)) < 1e-4
+    assert not np.allclose(encoded, round_labels, atol=0.1)
+
+
+def test_a_labels_start_without_the_pose_first_stage_is_named_before_work_starts():
+    config = test_config.get_config()
+    with config.unlocked():
+        config.pose_init.enabled = False
+        config.decoder_refit.rigid_rounds = 1
+        config.decoder_refit.rigid_start = "labels"
+    with pytest.raises(ValueError, match=r"rigid_start='labels' .* needs config\.pose_init\.enabled"):
+        train.validate_config(config)

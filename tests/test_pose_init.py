@@ -447,3 +447,17 @@ def test_bad_relabel_settings_are_named_before_work_starts(tiny_dataset, field, 
         config.pose_init[field] = value
     with pytest.raises(ValueError, match=message):
         train.validate_config(config)
+
+
+def test_the_final_labels_are_the_relabel_stage_s_when_it_runs_and_the_label_stage_s_otherwise(tmp_path):
+    labelled = np.random.default_rng(0).normal(size=(3, 6, 3, 3)).astype(np.float32)
+    relabelled = labelled + 1.0
+    spec = pose_init.PoseInitSpec()
+    assert spec.relabel_rounds == 0 and pose_init.final_labels(spec, tmp_path) is None
+    pose_init._save_arrays(tmp_path / "label.npz", rotations=labelled, count=np.asarray(3))
+    pose_init._save_arrays(tmp_path / "relabel.npz", rotations=relabelled, inertia=np.eye(3), count=np.asarray(3))
+    np.testing.assert_array_equal(pose_init.final_labels(spec, tmp_path), labelled)
+    relabel = dataclasses.replace(spec, relabel_rounds=1)
+    np.testing.assert_array_equal(pose_init.final_labels(relabel, tmp_path), relabelled)
+    (tmp_path / "relabel.npz").unlink()
+    assert pose_init.final_labels(relabel, tmp_path) is None

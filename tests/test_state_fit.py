@@ -345,35 +345,51 @@ def test_a_window_that_turns_further_than_a_half_turn_still_recovers_a_fast_top(
     assert figures["windows"] == 1 and error.max() < 5e-3
 
 
-def test_a_whole_trajectory_window_started_from_the_fit_through_its_encodings_recovers_every_top():
-    # Windows of 48 frames at 0.3 rad a frame, encodings 0.1 rad off: the five middle
-    # encodings' rate, carried 24 frames to a window's ends, leaves the pixel fit's basin
-    # for one of the four tops; the rigid-body rollout through all 48 encodings does not.
+@pytest.fixture(scope="module")
+def fast_tops():
+    """Four Euler tops, 48 frames at 0.3 rad a frame (scipy's float64 integration), their
+    uint8 frames, encodings 0.1 rad off each frame, and the render scaled to the frames."""
     rng = np.random.default_rng(6)
-    truth = []
+    truth, states = [], []
     for seed in range(4):
         q0 = ScipyRotation.random(random_state=20 + seed).as_quat(scalar_first=True)
         direction = rng.normal(size=3)
         pi0 = np.linalg.solve(INVERSE_INERTIA, 0.3 * direction / np.linalg.norm(direction))
         truth.append(reference_solution(q0, pi0, INVERSE_INERTIA, np.arange(48.0))[0])
+        states.append((q0, pi0))
     truth = np.asarray(truth)
     noise = ScipyRotation.from_rotvec(rng.normal(size=(4 * 48, 3)) * 0.1 / np.sqrt(3)).as_matrix()
     frames_float = np.asarray(render(jnp.asarray(truth.reshape(-1, 3, 3))))
     peak = float(frames_float.max())
     frames = np.round(frames_float / peak * 255).astype(np.uint8).reshape(4, 48, 16, 16, 3)
+    encodings = truth @ noise.reshape(4, 48, 3, 3)
+    return {
+        "truth": truth, "states": states, "frames": frames, "encodings": encodings,
+        "render": lambda rotations: render(rotations) / peak,
+    }  # fmt: skip
 
-    encodings, inertia_tensor = truth @ noise.reshape(4, 48, 3, 3), np.linalg.inv(INVERSE_INERTIA)
+
+def _worst_angles(labels, truth):
+    return np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(labels, -1, -2) @ truth))).max(axis=1)
+
+
+def test_a_whole_trajectory_window_started_from_the_fit_through_its_encodings_recovers_every_top(fast_tops):
+    # Windows of 48 frames at 0.3 rad a frame, encodings 0.1 rad off: the five middle
+    # encodings' rate, carried 24 frames to a window's ends, leaves the pixel fit's basin
+    # for one of the four tops; the rigid-body rollout through all 48 encodings does not.
+    truth, frames, encodings = fast_tops["truth"], fast_tops["frames"], fast_tops["encodings"]
+    inertia_tensor = np.linalg.inv(INVERSE_INERTIA)
 
     def labelled(start, starts=None):
         labels, figures = decoder_refit.rigid_window_labels(
-            lambda rotations: render(rotations) / peak, encodings, frames, inertia_tensor,
+            fast_tops["render"], encodings, frames, inertia_tensor,
             window=48, stride=4, fit_steps=4, substeps=8, start=start, starts=starts,
         )  # fmt: skip
         assert figures["windows"] == 4
         return labels
 
     def worst(labels):
-        return np.asarray(so3.rotation_angle(jnp.asarray(np.swapaxes(labels, -1, -2) @ truth))).max(axis=1)
+        return _worst_angles(labels, truth)
 
     middle, whole = worst(labelled("middle")), labelled("trajectory")
     assert np.sum(middle > 0.3) == 1 and np.sum(middle < 2e-3) == 3
@@ -383,3 +399,48 @@ def test_a_whole_trajectory_window_started_from_the_fit_through_its_encodings_re
     np.testing.assert_array_equal(labelled("trajectory", starts), whole)
     with pytest.raises(ValueError, match="starts hold 3 windows' states, the windows are 4"):
         labelled("trajectory", jax.tree.map(lambda leaf: leaf[:3], starts))
+
+
+def test_windows_started_from_rigid_body_labels_retrace_them_and_recover_every_top(fast_tops):
+    # A label stage's rigid-body fit through noisy poses: each top's path from a state
+    # 0.02 rad and 1 % of the rate off the truth (scipy, float64), 0.13-0.16 rad off it at
+    # worst over 48 frames. The line through the five middle labels is up to 0.28 rad off
+    # their path at a window's ends at these speeds; the fit to every fourth label is not.
+    truth, frames, encodings = fast_tops["truth"], fast_tops["frames"], fast_tops["encodings"]
+    inertia_tensor = np.linalg.inv(INVERSE_INERTIA)
+    rng = np.random.default_rng(7)
+    labels = []
+    for q0, pi0 in fast_tops["states"]:
+        axis = rng.normal(size=3)
+        turn = ScipyRotation.from_rotvec(0.02 * axis / np.linalg.norm(axis))
+        moved = (ScipyRotation.from_quat(q0, scalar_first=True) * turn).as_quat(scalar_first=True)
+        labels.append(reference_solution(moved, 1.01 * pi0, INVERSE_INERTIA, np.arange(48.0))[0])
+    labels = np.asarray(labels)
+    assert _worst_angles(labels, truth).min() > 0.1
+
+    starts = decoder_refit.label_starts(labels, encodings, inertia_tensor, window=48, substeps=8)
+    paths = jax.vmap(
+        lambda q, pi: dynamics.rollout(q, pi, jnp.asarray(INVERSE_INERTIA, jnp.float32), 1.0, 47, substeps=8)
+    )(starts.q, starts.pi)
+    assert _worst_angles(np.asarray(so3.quaternion_to_rotation(paths.q)), labels).max() < 1e-4
+
+    fitted, figures = decoder_refit.rigid_window_labels(
+        fast_tops["render"], encodings, frames, inertia_tensor,
+        window=48, stride=4, fit_steps=4, substeps=8, start="labels", starts=starts,
+    )  # fmt: skip
+    assert figures["windows"] == 4 and figures["kept"] == 0
+    assert _worst_angles(fitted, truth).max() < 2e-3
+
+    # Labels of the first two trajectories only: the other two start from the fit through
+    # their encodings.
+    half = decoder_refit.label_starts(labels[:2], encodings, inertia_tensor, window=48, substeps=8)
+    rest = decoder_refit.trajectory_starts(encodings[2:], inertia_tensor, window=48)
+    np.testing.assert_array_equal(np.asarray(half.q[:2]), np.asarray(starts.q[:2]))
+    np.testing.assert_array_equal(np.asarray(half.q[2:]), np.asarray(rest.q))
+    np.testing.assert_array_equal(np.asarray(half.pi[2:]), np.asarray(rest.pi))
+    with pytest.raises(ValueError, match=r"labels \(4, 40, 3, 3\) must be \(L, T, 3, 3\) for L <= N"):
+        decoder_refit.label_starts(labels[:, :40], encodings, inertia_tensor, window=48)
+    with pytest.raises(ValueError, match="start 'labels' needs the windows' states"):
+        decoder_refit.rigid_window_labels(
+            fast_tops["render"], encodings, frames, inertia_tensor, window=48, stride=4, fit_steps=1, start="labels"
+        )

@@ -186,8 +186,10 @@ def get_config() -> ml_collections.ConfigDict:
     # A window whose fitted path is on median further than this from its encodings (a fit
     # that left its basin) keeps its encodings; radians.
     config.decoder_refit.rigid_max_angle = 0.3
-    # A window's state before its pixel fit: from its five middle encodings ("middle") or a
-    # rigid-body rollout through all of them ("trajectory", for windows too long for the first).
+    # A window's state before its pixel fit: from its five middle encodings ("middle"), a
+    # rigid-body rollout through all of them ("trajectory", for windows too long for the
+    # first), or the pose-first stage's last labels, rigid-body paths with the model's J
+    # ("labels": the second's start at a small part of its cost; needs config.pose_init.enabled).
     config.decoder_refit.rigid_start = "middle"
 
     config.optimizer = ml_collections.ConfigDict()
