@@ -50,8 +50,9 @@ and the decoder moves with them (bundle adjustment, alternated). The longer the 
 less of the bias its six numbers can follow; but the five middle encodings' rate, carried
 to the ends of a long window, leaves the pixel fit's basin (the custom box's windows of 96
 frames: a tenth of their frames ended over 0.16 rad off), which the fit through every
-encoding does not, and nor does the labels' path, at a small part of its cost. Each round's labels are cached
-(``rigid_K.npz``, K from 0) before its first step, so a resumed refit continues the same round.
+encoding does not, nor the labels' path, at a small part of that fit's cost. Each round's
+labels are cached (``rigid_K.npz``, K from 0) before its first step, so a resumed refit
+continues the same round.
 """
 
 import dataclasses
