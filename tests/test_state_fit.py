@@ -401,7 +401,7 @@ def test_a_whole_trajectory_window_started_from_the_fit_through_its_encodings_re
         labelled("trajectory", jax.tree.map(lambda leaf: leaf[:3], starts))
 
 
-def test_windows_started_from_rigid_body_labels_retrace_them_and_recover_every_top(fast_tops):
+def test_windows_started_from_rigid_body_labels_retrace_them_and_recover_every_top(fast_tops, monkeypatch):
     # A label stage's rigid-body fit through noisy poses: each top's path from a state
     # 0.02 rad and 1 % of the rate off the truth (scipy, float64), 0.13-0.16 rad off it at
     # worst over 48 frames. The line through the five middle labels is up to 0.28 rad off
@@ -432,12 +432,21 @@ def test_windows_started_from_rigid_body_labels_retrace_them_and_recover_every_t
     assert _worst_angles(fitted, truth).max() < 2e-3
 
     # Labels of the first two trajectories only: the other two start from the fit through
-    # their encodings.
+    # their encodings (`trajectory_starts`, tested above; here a stand-in that records).
+    asked = []
+    rest = dynamics.RigidBodyState(q=jnp.ones((2, 4)), pi=jnp.zeros((2, 3)))
+
+    def through_encodings(given, inertia, *, window, frame_dt, show_progress):
+        asked.append((np.asarray(given), window))
+        return rest
+
+    monkeypatch.setattr(decoder_refit, "trajectory_starts", through_encodings)
     half = decoder_refit.label_starts(labels[:2], encodings, inertia_tensor, window=48, substeps=8)
-    rest = decoder_refit.trajectory_starts(encodings[2:], inertia_tensor, window=48)
-    np.testing.assert_array_equal(np.asarray(half.q[:2]), np.asarray(starts.q[:2]))
-    np.testing.assert_array_equal(np.asarray(half.q[2:]), np.asarray(rest.q))
-    np.testing.assert_array_equal(np.asarray(half.pi[2:]), np.asarray(rest.pi))
+    ((given, window),) = asked
+    np.testing.assert_array_equal(given, encodings[2:].astype(np.float32))
+    assert window == 48
+    np.testing.assert_array_equal(np.asarray(half.q), np.concatenate([np.asarray(starts.q[:2]), np.ones((2, 4))]))
+    np.testing.assert_array_equal(np.asarray(half.pi[2:]), np.zeros((2, 3)))
     with pytest.raises(ValueError, match=r"labels \(4, 40, 3, 3\) must be \(L, T, 3, 3\) for L <= N"):
         decoder_refit.label_starts(labels[:, :40], encodings, inertia_tensor, window=48)
     with pytest.raises(ValueError, match="start 'labels' needs the windows' states"):
