@@ -78,6 +78,9 @@ _ROUNDS = "rigid_rounds"  # and, with rigid-body rounds, each round's figures
 STATE_FRAMES = 5  # encodings at a window's middle that its start is taken from
 RIGID_STARTS = ("middle", "trajectory", "labels")  # where a window's state starts (module docstring)
 LABEL_FIT_STRIDE, LABEL_FIT_STEPS = 4, 6  # `label_starts`' fit to the labels' rotations
+# `label_starts`: labels further from their encodings than the larger of these (radians, and
+# a multiple of the median window's) are not a start.
+LABEL_MAX_DISAGREEMENT, LABEL_DISAGREEMENT_FACTOR = 0.1, 2.5
 
 
 def _rigid_labels_path(cache_dir: pathlib.Path, index: int) -> pathlib.Path:
@@ -387,6 +390,15 @@ def trajectory_starts(
     length = encodings.shape[1]
     window = min(window, length)
     windows = np.stack([e[b : b + window] for e in encodings for b in window_starts(length, window)])
+    return _rollout_starts(windows, inertia_tensor, frame_dt=frame_dt, show_progress=show_progress)
+
+
+def _rollout_starts(
+    windows: np.ndarray, inertia_tensor: np.ndarray, *, frame_dt: float, show_progress: bool
+) -> dynamics.RigidBodyState:
+    """States at the first frames of ``(P, w, 3, 3)`` windows of encodings: a rigid-body
+    rollout through each (`so3jax.trajectory_fit`, ``J`` held; its rate in frames, divided
+    by ``frame_dt``)."""
     inertia_tensor = jnp.asarray(inertia_tensor, jnp.float32)
     spec = trajectory_fit.FitSpec(fit_inertia=False, inertia_starts=1)
     fit = trajectory_fit.fit_trajectories(
@@ -409,7 +421,7 @@ def label_starts(
     solver: dynamics.SolverName = "rk4",
     substeps: int = 1,
     show_progress: bool = False,
-) -> dynamics.RigidBodyState:
+) -> tuple[dynamics.RigidBodyState, int]:
     """The ``"labels"`` starts of `rigid_window_labels`' windows, in its order.
 
     The pose-first stage's last labels (`so3jax.pose_init.final_labels`) are rigid-body
@@ -423,8 +435,18 @@ def label_starts(
     The line alone is not enough for a fast body: on four Euler tops at 0.3 rad a frame its
     path was up to 0.28 rad off the labels 24 frames from the middle, where the iterations
     retrace them to 6e-6 rad (`tests/test_state_fit.py`). No symmetry check is needed: one
-    rollout's frames agree. The trajectories past the labels' (a label stage over fewer
-    trajectories) start from `trajectory_starts`.
+    rollout's frames agree.
+
+    Where the labels went astray the encoder, which learnt from every trajectory, may not
+    have followed them: a window whose labels are on median further from its encodings
+    than `LABEL_MAX_DISAGREEMENT` radians, or `LABEL_DISAGREEMENT_FACTOR` times the median
+    window's figure if that is larger (an encoder's own noise), starts from the rollout
+    through its encodings instead (`trajectory_starts`' fit), as do the windows of
+    trajectories past the labels' (a label stage over fewer trajectories). On the custom
+    box's 700 training trajectories (a median of 0.041 rad) the threshold singles out the
+    10 whose labels are on median over 0.1 rad from the truth and no other: the others'
+    labels and encodings agree to 0.063 rad at the 98th percentile, the 10 disagree by
+    0.13-1.6.
 
     Args:
       labels: ``(L, T, 3, 3)`` rigid-body paths of the first ``L <= N`` trajectories, frame
@@ -435,10 +457,11 @@ def label_starts(
       frame_dt: time between frames.
       solver: `so3jax.dynamics.rollout` solver of the roll back.
       substeps: RK4 steps a frame.
-      show_progress: progress bar of `trajectory_starts`.
+      show_progress: progress bar of the rollouts through the encodings.
 
     Returns:
-      ``(P,)`` states at each window's first frame, trajectory by trajectory.
+      ``(starts, through_encodings)``: ``(P,)`` states at each window's first frame,
+      trajectory by trajectory, and how many of them are rollouts through the encodings.
     """
     labels = np.asarray(labels, np.float32)
     encodings = np.asarray(encodings, np.float32)
@@ -448,27 +471,38 @@ def label_starts(
     window = min(window, length)
     middle = (window - STATE_FRAMES) // 2
     firsts = window_starts(length, window)
-    centres = np.stack([path[b + middle : b + middle + STATE_FRAMES] for path in labels for b in firsts])
-    paths = np.stack([path[b : b + window : LABEL_FIT_STRIDE] for path in labels for b in firsts])
     inertia_tensor = jnp.asarray(inertia_tensor, jnp.float32)
     inverse_inertia = jnp.linalg.inv(inertia_tensor)
 
-    def one(centre, path):
+    def one(path, encoded):
         line = model.initial_state_from_encodings(
-            centre, inertia_tensor, frame_dt, solver=solver, substeps=substeps, frames_before=middle
-        )
-        return state_fit.fit_initial_state(
-            lambda rotations: rotations[..., None], path[..., None], line, inverse_inertia,
+            path[middle : middle + STATE_FRAMES], inertia_tensor, frame_dt,
+            solver=solver, substeps=substeps, frames_before=middle,
+        )  # fmt: skip
+        state = state_fit.fit_initial_state(
+            lambda rotations: rotations[..., None], path[::LABEL_FIT_STRIDE, ..., None], line, inverse_inertia,
             frame_dt * LABEL_FIT_STRIDE, steps=LABEL_FIT_STEPS, solver=solver, substeps=substeps * LABEL_FIT_STRIDE,
         ).state  # fmt: skip
+        return state, jnp.median(so3.rotation_angle(jnp.swapaxes(path, -1, -2) @ encoded))
 
-    state = jax.jit(jax.vmap(one))(jnp.asarray(centres), jnp.asarray(paths))
-    if len(labels) < count:
-        rest = trajectory_starts(
-            encodings[len(labels) :], inertia_tensor, window=window, frame_dt=frame_dt, show_progress=show_progress
-        )
-        state = jax.tree.map(lambda head, tail: jnp.concatenate([head, tail]), state, rest)
-    return state
+    labelled = [(n, b) for n in range(len(labels)) for b in firsts]
+    state, disagreement = jax.jit(jax.vmap(one))(
+        jnp.asarray(np.stack([labels[n, b : b + window] for n, b in labelled])),
+        jnp.asarray(np.stack([encodings[n, b : b + window] for n, b in labelled])),
+    )
+    q = np.concatenate([np.asarray(state.q), np.zeros(((count - len(labels)) * len(firsts), 4), np.float32)])
+    pi = np.concatenate([np.asarray(state.pi), np.zeros(((count - len(labels)) * len(firsts), 3), np.float32)])
+    pairs = [(n, b) for n in range(count) for b in firsts]
+    disagreement = np.asarray(disagreement)
+    threshold = max(LABEL_MAX_DISAGREEMENT, LABEL_DISAGREEMENT_FACTOR * float(np.median(disagreement)))
+    astray = np.flatnonzero(np.concatenate([disagreement > threshold, np.ones(len(pairs) - len(labelled), bool)]))
+    if len(astray):
+        rest = _rollout_starts(
+            np.stack([encodings[pairs[i][0], pairs[i][1] : pairs[i][1] + window] for i in astray]), inertia_tensor,
+            frame_dt=frame_dt, show_progress=show_progress,
+        )  # fmt: skip
+        q[astray], pi[astray] = np.asarray(rest.q), np.asarray(rest.pi)
+    return dynamics.RigidBodyState(q=jnp.asarray(q), pi=jnp.asarray(pi)), len(astray)
 
 
 def _settings(spec: RefitSpec, start: str, train_images: np.ndarray) -> dict:
@@ -622,6 +656,7 @@ def refit_decoder(
         for index in range(spec.rigid_rounds)
     ]
     starts = None  # the rounds' windows' starts: the encodings are the same every round
+    through_encodings = 0  # of the "labels" starts, those taken from the encodings instead
     for begin, length, peak, round_index in phases:
         if done >= begin + length:
             continue
@@ -645,7 +680,7 @@ def refit_decoder(
                     )  # fmt: skip
                     start_seconds = round(time.perf_counter() - round_tick, 1)
                 if spec.rigid_start == "labels" and starts is None:
-                    starts = label_starts(
+                    starts, through_encodings = label_starts(
                         np.asarray(labels)[:, context:], rotations, inertia_tensor, window=spec.rigid_window,
                         frame_dt=model_spec.frame_dt, solver=model_spec.solver, substeps=model_spec.rk4_substeps,
                         show_progress=show_progress,
@@ -659,6 +694,8 @@ def refit_decoder(
                     show_progress=show_progress,
                 )  # fmt: skip
                 round_figures["start_seconds"] = start_seconds  # 0: made by an earlier round
+                if spec.rigid_start == "labels":
+                    round_figures["starts_through_encodings"] = through_encodings
                 round_figures["fit_seconds"] = round(time.perf_counter() - round_tick, 1)
                 rounds = [*rounds[:round_index], round_figures]
                 if write:

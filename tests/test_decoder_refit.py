@@ -295,7 +295,8 @@ def test_whole_trajectory_rounds_make_their_starts_once_and_a_continuation_makes
 
 def test_a_round_started_from_labels_fits_its_windows_from_the_labels_paths(start, tmp_path, monkeypatch):
     # With no pixel iterations a window's labels are its start's rollout: from rigid-body
-    # labels (scipy's float64 paths with the model's J), those paths themselves.
+    # labels (scipy's float64 paths with the model's J), those paths themselves. The
+    # encoder stands in as one that learnt the labels: their paths turned 0.05 rad.
     spec, variables, frames = start
     context = spec.context_frames
     inertia_tensor = np.asarray(inertia.spd_from_params(variables["params"]["inertia"]), np.float64)
@@ -314,6 +315,9 @@ def test_a_round_started_from_labels_fits_its_windows_from_the_labels_paths(star
     )  # fmt: skip
     with pytest.raises(ValueError, match="rigid_start 'labels' needs the pose-first stage's labels"):
         decoder_refit.refit_decoder(refit, spec, variables, frames, key=jax.random.key(2), cache_dir=tmp_path / "none")
+    turn = ScipyRotation.from_rotvec([0.05, 0.0, 0.0]).as_matrix()
+    encoded = (labels[:, context:] @ turn).astype(np.float32)
+    monkeypatch.setattr(decoder_refit.pose_init, "encode_trajectories", lambda *args, **kwargs: encoded)
     trained_on = []
     real_make = decoder_refit.make_refit_step
 
@@ -326,11 +330,12 @@ def test_a_round_started_from_labels_fits_its_windows_from_the_labels_paths(star
         refit, spec, variables, frames, key=jax.random.key(2), cache_dir=tmp_path / "labels", labels=labels,
         show_progress=False,
     )  # fmt: skip
-    assert figures["rigid_rounds"][0]["windows"] == len(frames)
-    encoded, round_labels = trained_on
+    (round_figures,) = figures["rigid_rounds"]
+    assert round_figures["windows"] == len(frames) and round_figures["starts_through_encodings"] == 0
+    refit_inputs, round_labels = trained_on
+    np.testing.assert_array_equal(refit_inputs, encoded)
     angles = so3.rotation_angle(jnp.asarray(np.swapaxes(round_labels, -1, -2) @ labels[:, context:], jnp.float32))
     assert float(jnp.max(angles)) < 1e-4
-    assert not np.allclose(encoded, round_labels, atol=0.1)
 
 
 def test_a_labels_start_without_the_pose_first_stage_is_named_before_work_starts():

@@ -406,6 +406,7 @@ def test_windows_started_from_rigid_body_labels_retrace_them_and_recover_every_t
     # 0.02 rad and 1 % of the rate off the truth (scipy, float64), 0.13-0.16 rad off it at
     # worst over 48 frames. The line through the five middle labels is up to 0.28 rad off
     # their path at a window's ends at these speeds; the fit to every fourth label is not.
+    # Windows whose labels disagree with their encodings start from the encodings instead.
     truth, frames, encodings = fast_tops["truth"], fast_tops["frames"], fast_tops["encodings"]
     inertia_tensor = np.linalg.inv(INVERSE_INERTIA)
     rng = np.random.default_rng(7)
@@ -418,7 +419,10 @@ def test_windows_started_from_rigid_body_labels_retrace_them_and_recover_every_t
     labels = np.asarray(labels)
     assert _worst_angles(labels, truth).min() > 0.1
 
-    starts = decoder_refit.label_starts(labels, encodings, inertia_tensor, window=48, substeps=8)
+    starts, through_encodings = decoder_refit.label_starts(labels, encodings, inertia_tensor, window=48, substeps=8)
+    # The labels are on median 0.11-0.13 rad from encodings 0.1 rad off the truth: an
+    # encoder's noise, not labels astray.
+    assert through_encodings == 0
     paths = jax.vmap(
         lambda q, pi: dynamics.rollout(q, pi, jnp.asarray(INVERSE_INERTIA, jnp.float32), 1.0, 47, substeps=8)
     )(starts.q, starts.pi)
@@ -431,22 +435,26 @@ def test_windows_started_from_rigid_body_labels_retrace_them_and_recover_every_t
     assert figures["windows"] == 4 and figures["kept"] == 0
     assert _worst_angles(fitted, truth).max() < 2e-3
 
-    # Labels of the first two trajectories only: the other two start from the fit through
-    # their encodings (`trajectory_starts`, tested above; here a stand-in that records).
+    # Labels astray (the second trajectory's turned 0.5 rad) and labels of the first three
+    # trajectories only: the second and the fourth start from the rollout through their
+    # encodings (`trajectory_starts`' fit, tested above; here a stand-in that records).
     asked = []
-    rest = dynamics.RigidBodyState(q=jnp.ones((2, 4)), pi=jnp.zeros((2, 3)))
 
-    def through_encodings(given, inertia, *, window, frame_dt, show_progress):
-        asked.append((np.asarray(given), window))
-        return rest
+    def through(windows, inertia, *, frame_dt, show_progress):
+        asked.append(np.asarray(windows))
+        return dynamics.RigidBodyState(q=jnp.ones((len(windows), 4)), pi=jnp.zeros((len(windows), 3)))
 
-    monkeypatch.setattr(decoder_refit, "trajectory_starts", through_encodings)
-    half = decoder_refit.label_starts(labels[:2], encodings, inertia_tensor, window=48, substeps=8)
-    ((given, window),) = asked
-    np.testing.assert_array_equal(given, encodings[2:].astype(np.float32))
-    assert window == 48
-    np.testing.assert_array_equal(np.asarray(half.q), np.concatenate([np.asarray(starts.q[:2]), np.ones((2, 4))]))
-    np.testing.assert_array_equal(np.asarray(half.pi[2:]), np.zeros((2, 3)))
+    monkeypatch.setattr(decoder_refit, "_rollout_starts", through)
+    astray = labels[:3].copy()
+    astray[1] = astray[1] @ ScipyRotation.from_rotvec([0.5, 0.0, 0.0]).as_matrix()
+    mixed, through_encodings = decoder_refit.label_starts(astray, encodings, inertia_tensor, window=48, substeps=8)
+    assert through_encodings == 2
+    (windows,) = asked
+    np.testing.assert_array_equal(windows, encodings[[1, 3]].astype(np.float32))
+    mixed_q, mixed_pi = np.asarray(mixed.q), np.asarray(mixed.pi)
+    np.testing.assert_array_equal(mixed_q[[1, 3]], np.ones((2, 4)))
+    np.testing.assert_array_equal(mixed_q[[0, 2]], np.asarray(starts.q)[[0, 2]])
+    np.testing.assert_array_equal(mixed_pi[[0, 2]], np.asarray(starts.pi)[[0, 2]])
     with pytest.raises(ValueError, match=r"labels \(4, 40, 3, 3\) must be \(L, T, 3, 3\) for L <= N"):
         decoder_refit.label_starts(labels[:, :40], encodings, inertia_tensor, window=48)
     with pytest.raises(ValueError, match="start 'labels' needs the windows' states"):
