@@ -13,7 +13,7 @@ import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 from experiments.configs import test as test_config
-from so3jax import inertia, model, pose_init, pose_search, train, trajectory_fit
+from so3jax import decoder_refit, inertia, model, pose_init, pose_search, train, trajectory_fit
 
 TINY_POSE_INIT = dict(
     enabled=True, search_trajectories=2, grid_size=256, num_neighbours=8, num_splats=16, search_rounds=2,
@@ -461,3 +461,31 @@ def test_the_final_labels_are_the_relabel_stage_s_when_it_runs_and_the_label_sta
     np.testing.assert_array_equal(pose_init.final_labels(relabel, tmp_path), relabelled)
     (tmp_path / "relabel.npz").unlink()
     assert pose_init.final_labels(relabel, tmp_path) is None
+
+
+def test_a_run_s_rigid_body_round_starts_from_the_label_stage_s_labels(pose_first_run, tmp_path, monkeypatch):
+    config, first, _ = pose_first_run
+    config = config.copy_and_resolve_references()
+    second = tmp_path / "labels"
+    shutil.copytree(first / train.POSE_INIT_DIR, second / train.POSE_INIT_DIR)
+    with config.unlocked():
+        config.training.num_steps = 1
+        config.decoder_refit.update(
+            steps=2, rigid_rounds=1, rigid_steps=2, rigid_window=100, rigid_fit_steps=0, rigid_start="labels"
+        )
+    given = []
+    real_starts = decoder_refit.label_starts
+
+    def recording(labels, *args, **kwargs):
+        given.append(np.asarray(labels))
+        return real_starts(labels, *args, **kwargs)
+
+    monkeypatch.setattr(decoder_refit, "label_starts", recording)
+    train.train_and_evaluate(config, second)
+    with np.load(second / train.POSE_INIT_DIR / "label.npz") as stored:  # no relabel stage in this run
+        expected = stored["rotations"]
+    (labels,) = given  # the frames the encoder sees with their context
+    context = int(config.model.get("encoder_context", 1)) - 1
+    np.testing.assert_array_equal(labels, expected[:, context:])
+    (round_figures,) = decoder_refit.finished_report(second / decoder_refit.REFIT_DIR)["rigid_rounds"]
+    assert round_figures["windows"] == len(expected) and "starts_through_encodings" in round_figures

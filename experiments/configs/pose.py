@@ -90,6 +90,16 @@ def get_config(preset: str = "uniform_prism"):
     # window's start comes from were turned to agree by the symmetries, and with that 4.94 ->
     # 4.53 (BUILD_NOTES.md, "The decoder's pose bias, and a rigid-body round").
     config.decoder_refit.rigid_rounds = 1
+    # The round's window is the whole trajectory (100 frames, clipped to the trajectories'
+    # length), started from the pose-first stage's last labels: six numbers over a whole
+    # trajectory cannot follow the decoder's pose bias as windows of 24 did. Chosen on
+    # validation against the windows of 24 from the middle: the uniform prism's 30-step MSE
+    # 5.05 -> 4.17 and the custom box's 4.53 -> 3.96 (from the rollout through the
+    # encodings, which the labels' start matched to the digit); the same pixel work a round
+    # (a quarter of the windows, four times the frames); the nu prism, nu cube and uniform
+    # cube not yet rerun (BUILD_NOTES.md, "Windows started from the labels").
+    config.decoder_refit.rigid_window = 100
+    config.decoder_refit.rigid_start = "labels"
     config.decoder_refit.rigid_stride = 4
     # The decoder's two hidden layers widened from the paper's 84 and 120 to 256 and 512 (the
     # decoder still sees the rotation alone). Chosen on validation (uniform prism, one command
