@@ -340,19 +340,24 @@ def rigid_window_labels(
     labels = np.array(encodings)
     before, after, kept = [], [], 0
     progress = tqdm(total=len(pairs), desc="rigid-body windows", unit="window", disable=not show_progress)
+    chunk = min(chunk, len(pairs))
     for first in range(0, len(pairs), chunk):
-        block = pairs[first : first + chunk]
+        # The last block padded with its first window to a whole chunk: one compiled program.
+        indices = list(range(first, min(first + chunk, len(pairs))))
+        real = len(indices)
+        indices += [first] * (chunk - real)
+        block = [pairs[i] for i in indices]
         rotations, cost_before, cost_after, keep = fit_chunk(
             jnp.asarray(np.stack([encodings[n, b : b + window] for n, b in block])),
             jnp.asarray(np.stack([frames[n, b : b + window] for n, b in block])),
-            None if given is None else dynamics.RigidBodyState(*(leaf[first : first + chunk] for leaf in given)),
+            None if given is None else dynamics.RigidBodyState(*(leaf[np.asarray(indices)] for leaf in given)),
         )
-        for (n, b), path in zip(block, np.asarray(rotations), strict=True):
+        for (n, b), path in zip(block[:real], np.asarray(rotations)[:real], strict=True):
             labels[n, b : b + window] = path
-        before.append(np.asarray(cost_before))
-        after.append(np.asarray(cost_after))
-        kept += int(np.sum(np.asarray(keep)))
-        progress.update(len(block))
+        before.append(np.asarray(cost_before)[:real])
+        after.append(np.asarray(cost_after)[:real])
+        kept += int(np.sum(np.asarray(keep)[:real]))
+        progress.update(real)
     progress.close()
     figures = {
         "windows": len(pairs),

@@ -319,8 +319,16 @@ def test_rigid_body_windows_through_the_pixels_recover_an_euler_top_from_noisy_e
         scaled, encodings, frames.reshape(2, 13, 16, 16, 3), np.linalg.inv(INVERSE_INERTIA),
         window=6, stride=2, fit_steps=4, substeps=8, chunk=4, max_angle=0.02,
     )  # fmt: skip
-    assert np.median(moved) > 0.03 and kept_figures["kept"] == 6
+    assert np.median(moved) > 0.03 and kept_figures["kept"] == 6  # the padded block's copies not counted
     np.testing.assert_array_equal(kept_labels, encodings.astype(np.float32))
+    # Six windows in blocks of 4: the last block, padded with copies, gives what one block does.
+    whole, whole_figures = decoder_refit.rigid_window_labels(
+        scaled, encodings, frames.reshape(2, 13, 16, 16, 3), np.linalg.inv(INVERSE_INERTIA),
+        window=6, stride=2, fit_steps=4, substeps=8, chunk=6,
+    )  # fmt: skip
+    np.testing.assert_allclose(whole, labels, atol=1e-5)
+    assert whole_figures["cost_before"] == pytest.approx(figures["cost_before"], rel=1e-5)
+    assert whole_figures["cost_after"] == pytest.approx(figures["cost_after"], rel=1e-4)
 
 
 def test_a_window_that_turns_further_than_a_half_turn_still_recovers_a_fast_top():
