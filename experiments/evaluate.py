@@ -2,6 +2,7 @@
 
     python -m experiments.evaluate --workdir=runs/cpu/uniform_prism/model [--checkpoint=best]
         [--initial_state_fit_steps=N] [--[no]initial_state_symmetry_check] [--initial_state_consensus_angle=RAD]
+        [--initial_state_consensus_starts=RAD,...]
 
 Scores the train and test splits with the paper's 30-step rollout protocol (the frames
 are in so3jax/evaluate.py's docstring), writes ``DIR/eval.json`` and ``DIR/figures/``
@@ -49,6 +50,31 @@ _CONSENSUS = flags.DEFINE_float(
 )
 
 
+_CONSENSUS_STARTS = flags.DEFINE_list(
+    "initial_state_consensus_starts",
+    None,
+    "Overrides the run's config.model.initial_state_consensus_starts: comma-separated angles in radians, "
+    "each adding a start to the state's fit (the window's consensus at that angle); the lowest pixel cost "
+    "on the conditioning frames is kept (so3jax/evaluate.py; 'none': one start).",
+)
+
+
+def _angles(values: list[str] | None) -> tuple[float, ...] | None:
+    """The ``--initial_state_consensus_starts`` angles, or None when the flag is not given."""
+    if values is None:
+        return None
+    if values == ["none"]:
+        return ()
+    try:
+        return tuple(float(value) for value in values)
+    except ValueError:
+        command_line.exit_with(
+            ValueError(
+                f"--initial_state_consensus_starts must be angles in radians or 'none', got {','.join(values)!r}"
+            )
+        )
+
+
 def main(argv):
     del argv
     logging.set_verbosity(logging.WARNING)
@@ -61,6 +87,7 @@ def main(argv):
             initial_state_fit_steps=_FIT_STEPS.value,
             initial_state_symmetry_check=_SYMMETRY_CHECK.value,
             initial_state_consensus_angle=_CONSENSUS.value,
+            initial_state_consensus_starts=_angles(_CONSENSUS_STARTS.value),
             notify=print,
         )
     except command_line.USER_ERRORS as error:
@@ -73,6 +100,12 @@ def main(argv):
     for split, rows in result["pixel_mse"].items():
         cells = ", ".join(f"{name} {row['mean']:.2f} +- {row['std']:.2f}" for name, row in rows.items())
         print(f"  {split} pixel MSE x1e3 over frames {result['protocol']['scored_frames']}: {cells}")
+    starts = result["method"]["initial_state_consensus_starts"]
+    if starts:
+        chosen = ", ".join(
+            f"{split} {sum(counts[1:])} of {sum(counts)}" for split, counts in result["initial_state_starts"].items()
+        )
+        print(f"  the state's fit kept a start from the window's consensus at {starts} rad on: {chosen}")
     latent = result["latent"]
     print(f"  latent speed {latent['encoded_rad_per_frame']:.4f} rad/frame (truth {latent['true_rad_per_frame']:.4f})")
     clear = latent.get("speed_clear_of_face_on")

@@ -108,6 +108,8 @@ class TrajectoryRollout(NamedTuple):
       predicted_momenta: ``(H+k, 3)`` Lie-Poisson rollout momenta of frames
         ``F-k .. F+H-1`` (model units; ``k = spec.initial_state_frames``); zeros for
         the baselines.
+      chosen_start: which start the rollout's state was fitted from: 0 the window's own,
+        ``i`` the consensus at ``spec.initial_state_consensus_starts[i - 1]``.
     """
 
     predictions: jax.Array
@@ -115,6 +117,7 @@ class TrajectoryRollout(NamedTuple):
     encoded_rotations: jax.Array
     predicted_rotations: jax.Array
     predicted_momenta: jax.Array
+    chosen_start: jax.Array | int = 0
 
 
 def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, protocol: Protocol) -> TrajectoryRollout:
@@ -137,6 +140,7 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
     frame_of = lambda t: t - spec.context_frames  # noqa: E731
     k = spec.initial_state_frames
     momenta = jnp.zeros((horizon + k, 3), frames.dtype)
+    chosen = jnp.zeros((), jnp.int32)
     if spec.dynamics == "lie_poisson":
         inertia_tensor = inertia.spd_from_params(params["inertia"])
         inverse_inertia = jnp.linalg.inv(inertia_tensor)
@@ -147,12 +151,25 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
             window = state_fit.agree_by_symmetries(window, state_fit.inertia_symmetries(inertia_tensor)).rotations
         if spec.initial_state_consensus_angle:
             window = state_fit.replace_by_consensus(window, spec.initial_state_consensus_angle).rotations
-        start = model.initial_state_from_encodings(
-            window, inertia_tensor, spec.frame_dt,
+        state_from = functools.partial(
+            model.initial_state_from_encodings, inertia_tensor=inertia_tensor, frame_dt=spec.frame_dt,
             solver=spec.solver, substeps=spec.rk4_substeps, frames_before=first - k - begin,
         )  # fmt: skip
-        if spec.initial_state_fit_steps:
-            start = _fit_to_conditioning_frames(spec, variables, frames[begin:first], start, inverse_inertia)
+        fit = functools.partial(
+            _fit_to_conditioning_frames, spec, variables, frames[begin:first], inverse_inertia=inverse_inertia
+        )
+        if spec.initial_state_consensus_starts:
+            # The window's own start first, then one for each consensus angle; the lowest pixel cost wins.
+            consensus = [
+                state_fit.replace_by_consensus(window, a).rotations for a in spec.initial_state_consensus_starts
+            ]
+            fits = jax.vmap(fit)(state_from(jnp.stack([window, *consensus])))
+            chosen = jnp.argmin(jnp.where(jnp.isfinite(fits.cost), fits.cost, jnp.inf))  # the first on a tie
+            start = jax.tree.map(lambda x: x[chosen], fits.state)
+        else:
+            start = state_from(window)
+            if spec.initial_state_fit_steps:
+                start = fit(start).state
         states = dynamics.rollout(
             start.q,
             start.pi,
@@ -185,6 +202,7 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
         encoded_rotations=encoded,
         predicted_rotations=predicted,
         predicted_momenta=momenta,
+        chosen_start=chosen,
     )
 
 
@@ -198,15 +216,14 @@ def forward_mode_renderer(spec: model.ModelSpec, variables) -> state_fit.Rendere
     return lambda rotations: model.decode(plain, variables, rotations, train=False)[0]
 
 
-def _fit_to_conditioning_frames(spec, variables, frames, start, inverse_inertia):
+def _fit_to_conditioning_frames(spec, variables, frames, start, *, inverse_inertia):
     """``start``, the state at the first of the conditioning ``frames``, fitted to the
-    pixels of all of them (`so3jax.state_fit`) through `forward_mode_renderer`."""
-    fit = state_fit.fit_initial_state(
+    pixels of all of them (`so3jax.state_fit`) through `forward_mode_renderer`: the `so3jax.state_fit.StateFit`."""
+    return state_fit.fit_initial_state(
         forward_mode_renderer(spec, variables),
         frames, start, inverse_inertia, spec.frame_dt,
         steps=spec.initial_state_fit_steps, solver=spec.solver, substeps=spec.rk4_substeps,
     )  # fmt: skip
-    return fit.state
 
 
 def frame_mse(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -224,12 +241,14 @@ class SplitEvaluation(NamedTuple):
       encoded_rotations: ``(N, F+H-c, 3, 3)``, frames ``c .. F+H-1`` (`TrajectoryRollout`).
       predicted_rotations: ``(N, H, 3, 3)``.
       predicted_momenta: ``(N, H+k, 3)`` (`TrajectoryRollout`).
+      chosen_starts: ``(N,)`` each trajectory's `TrajectoryRollout.chosen_start`.
     """
 
     per_step_mse: dict[str, np.ndarray]
     encoded_rotations: np.ndarray
     predicted_rotations: np.ndarray
     predicted_momenta: np.ndarray
+    chosen_starts: np.ndarray | None = None
 
 
 def evaluate_split(
@@ -272,16 +291,18 @@ def evaluate_split(
             "mean_training_image": frame_mse(mean_image, scored),
             "autoencoder": frame_mse(rollout.reconstructions, scored),
         }
-        return errors, rollout.encoded_rotations, rollout.predicted_rotations, rollout.predicted_momenta
+        rotations = rollout.encoded_rotations, rollout.predicted_rotations, rollout.predicted_momenta
+        return errors, *rotations, rollout.chosen_start
 
     batched = jax.jit(jax.vmap(one, in_axes=(None, 0)))
-    errors, encoded, predicted, momenta = chunked_map(
+    errors, encoded, predicted, momenta, chosen = chunked_map(
         functools.partial(batched, variables), [images[:, :count]], chunk,
         description=description, show_progress=show_progress,
     )  # fmt: skip
     return SplitEvaluation(
-        per_step_mse=errors, encoded_rotations=encoded, predicted_rotations=predicted, predicted_momenta=momenta
-    )
+        per_step_mse=errors, encoded_rotations=encoded, predicted_rotations=predicted, predicted_momenta=momenta,
+        chosen_starts=chosen,
+    )  # fmt: skip
 
 
 def decoder_mse_at_rotations(

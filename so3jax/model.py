@@ -106,6 +106,11 @@ class ModelSpec:
       initial_state_consensus_angle: then the encodings further than this many radians
         from the window's consensus line are replaced by the line through the others
         (`so3jax.state_fit.replace_by_consensus`; evaluation only, 0: off, the paper's).
+      initial_state_consensus_starts: angles in radians, each adding a start to the fit:
+        the window with its encodings further than that angle from its consensus line
+        replaced. Every start is fitted to the conditioning pixels and the fit with the
+        lowest pixel cost is kept (ties keep the window's own start); needs
+        ``initial_state_fit_steps`` (evaluation only, empty: one start, the paper's).
     """
 
     image_size: int = 28
@@ -129,6 +134,7 @@ class ModelSpec:
     initial_state_fit_steps: int = 0
     initial_state_symmetry_check: bool = False
     initial_state_consensus_angle: float = 0.0
+    initial_state_consensus_starts: tuple[float, ...] = ()
 
     def __post_init__(self):
         check_spec_fields(lambda field: getattr(self, field))
@@ -163,6 +169,7 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
     )  # fmt: skip
     symmetry_check = value("initial_state_symmetry_check")
     consensus = value("initial_state_consensus_angle")
+    consensus_starts = value("initial_state_consensus_starts")
     if dyn not in DYNAMICS_PARAMS:
         raise ValueError(f"{name('dynamics')} must be one of {sorted(DYNAMICS_PARAMS)}, got {dyn!r}")
     if not (isinstance(octaves, int) and octaves >= 0):
@@ -180,6 +187,19 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
     if not (isinstance(consensus, (int, float)) and not isinstance(consensus, bool) and 0 <= consensus < math.pi):
         raise ValueError(
             f"{name('initial_state_consensus_angle')} must be an angle in [0, pi) radians (0: off), got {consensus!r}"
+        )
+    if not (
+        isinstance(consensus_starts, (tuple, list))
+        and all(isinstance(a, (int, float)) and not isinstance(a, bool) and 0 < a < math.pi for a in consensus_starts)
+    ):
+        raise ValueError(
+            f"{name('initial_state_consensus_starts')} must be angles in (0, pi) radians (empty: off), "
+            f"got {consensus_starts!r}"
+        )
+    if consensus_starts and not fit_steps:
+        raise ValueError(
+            f"{name('initial_state_consensus_starts')}={tuple(consensus_starts)} needs "
+            f"{name('initial_state_fit_steps')} > 0: each start's fit to the conditioning pixels chooses among them"
         )
     if not (isinstance(context, int) and context >= 1):
         raise ValueError(f"{name('encoder_context')} must be a positive integer (frames), got {context!r}")
@@ -199,6 +219,7 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
         ("initial_state_frames", state_frames),
         ("initial_state_symmetry_check", symmetry_check),
         ("initial_state_consensus_angle", consensus),
+        ("initial_state_consensus_starts", tuple(consensus_starts)),
     ):
         if shown != SPEC_DEFAULTS[field] and dyn != "lie_poisson":
             raise ValueError(

@@ -661,6 +661,9 @@ def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0, refit_r
         variants.append("encodings turned by J's symmetries to agree")
     if spec.initial_state_consensus_angle:
         variants.append(f"encodings {spec.initial_state_consensus_angle:g} rad off the window's consensus replaced")
+    if spec.initial_state_consensus_starts:
+        angles = "/".join(f"{a:g}" for a in spec.initial_state_consensus_starts)
+        variants.append(f"the fit's starts from the window's consensus at {angles} rad too, the lowest pixel cost kept")
     if refit_steps > 0 or refit_rounds > 0:
         refit = f"decoder refit {refit_steps} steps"
         if refit_rounds:
@@ -685,6 +688,7 @@ def evaluate_workdir(
     initial_state_fit_steps: int | None = None,
     initial_state_symmetry_check: bool | None = None,
     initial_state_consensus_angle: float | None = None,
+    initial_state_consensus_starts: tuple[float, ...] | None = None,
     notify=logging.warning,
 ) -> dict:
     """Evaluates a trained run and writes ``eval.json`` and ``figures/`` into its workdir.
@@ -704,6 +708,9 @@ def evaluate_workdir(
       initial_state_consensus_angle: overrides the run's
         ``config.model.initial_state_consensus_angle`` (`so3jax.state_fit.replace_by_consensus`;
         evaluation only, as the fit).
+      initial_state_consensus_starts: overrides the run's
+        ``config.model.initial_state_consensus_starts`` (`so3jax.evaluate.rollout_trajectory`;
+        evaluation only, as the fit).
       notify: receives the lines about skipped checkpoints and a torn metrics line.
 
     Returns:
@@ -721,7 +728,12 @@ def evaluate_workdir(
         config.model.initial_state_symmetry_check = initial_state_symmetry_check
     if initial_state_consensus_angle is not None:
         config.model.initial_state_consensus_angle = initial_state_consensus_angle
-    overrides = (initial_state_fit_steps, initial_state_symmetry_check, initial_state_consensus_angle)
+    if initial_state_consensus_starts is not None:
+        config.model.initial_state_consensus_starts = tuple(initial_state_consensus_starts)
+    overrides = (
+        initial_state_fit_steps, initial_state_symmetry_check, initial_state_consensus_angle,
+        initial_state_consensus_starts,
+    )  # fmt: skip
     if any(override is not None for override in overrides):
         train.validate_config(config)
     metrics_path = workdir / "metrics.jsonl"
@@ -775,6 +787,7 @@ def evaluate_workdir(
             "initial_state_fit_steps": spec.initial_state_fit_steps,
             "initial_state_symmetry_check": spec.initial_state_symmetry_check,
             "initial_state_consensus_angle": spec.initial_state_consensus_angle,
+            "initial_state_consensus_starts": list(spec.initial_state_consensus_starts),
             "dynamics_parameter_count": baselines.parameter_count(dynamics_params),
             "loss_weights": {name: float(value) for name, value in config.loss_weights.items()},
         },
@@ -808,6 +821,12 @@ def evaluate_workdir(
             "seconds_per_split": seconds,
         },
         "pixel_mse": rows,
+        # How many trajectories of each split took each start of the state's fit (the
+        # window's own first, then the consensus at each of initial_state_consensus_starts).
+        "initial_state_starts": {
+            split: np.bincount(result.chosen_starts, minlength=1 + len(spec.initial_state_consensus_starts)).tolist()
+            for split, result in results.items()
+        },
         "latent": latent,
         "latent_val": latent_val,
         "figures": figure_paths,

@@ -169,12 +169,13 @@ def evaluated_workdir(tmp_path_factory):
         f"--config.dataset.path={root / 'data'}",
     ]  # fmt: skip
     subprocess.run(run, cwd=REPO, check=True, capture_output=True)
-    # With the rollout's state fitted to the conditioning pixels (one step) and its encodings
-    # checked against J's symmetries: the run's own config says neither (the flags override it).
+    # With the rollout's state fitted to the conditioning pixels (one step) from three starts and
+    # its encodings checked against J's symmetries: the run's own config says none of it (the
+    # flags override it).
     evaluation = subprocess.run(
         [
             sys.executable, "-m", "experiments.evaluate", f"--workdir={workdir}", "--initial_state_fit_steps=1",
-            "--initial_state_symmetry_check",
+            "--initial_state_symmetry_check", "--initial_state_consensus_starts=0.3,0.5",
         ],
         cwd=REPO, check=True, capture_output=True, text=True,
     )  # fmt: skip
@@ -234,8 +235,15 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     assert result["latent_val"]["inertia"]["learned_normalised_moments"] == inertia["learned_normalised_moments"]
     assert (
         "Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step), encodings turned by J's symmetries "
-        "to agree) at step 8 (latest); "
-        "6 dynamics parameters, 2 conditioning frames" in stdout
+        "to agree, the fit's starts from the window's consensus at 0.3/0.5 rad too, the lowest pixel cost kept) "
+        "at step 8 (latest); 6 dynamics parameters, 2 conditioning frames" in stdout
+    )
+    # Two encodings always agree with their own line: every consensus start is the window's
+    # own, and the tie keeps it.
+    assert result["method"]["initial_state_consensus_starts"] == [0.3, 0.5]
+    assert result["initial_state_starts"] == {"train": [7, 0, 0], "val": [1, 0, 0], "test": [2, 0, 0]}
+    assert (
+        "kept a start from the window's consensus at [0.3, 0.5] rad on: train 0 of 7, val 0 of 1, test 0 of 2" in stdout
     )
     assert (
         result["method"]["initial_state_fit_steps"] == 1 and result["config"]["model"]["initial_state_fit_steps"] == 1
@@ -249,6 +257,8 @@ def test_a_bad_fit_override_is_named_before_the_evaluation_starts(evaluated_work
     before = (workdir / "eval.json").read_bytes()
     with pytest.raises(ValueError, match=r"config\.model\.initial_state_fit_steps must be a non-negative integer"):
         report.evaluate_workdir(workdir, initial_state_fit_steps=-3)
+    with pytest.raises(ValueError, match=r"config\.model\.initial_state_consensus_starts must be angles in \(0, pi\)"):
+        report.evaluate_workdir(workdir, initial_state_consensus_starts=(0.3, 4.0))
     assert (workdir / "eval.json").read_bytes() == before
 
 

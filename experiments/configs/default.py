@@ -104,6 +104,11 @@ def get_config() -> ml_collections.ConfigDict:
     # not taken: each moves a few trajectories of 4,000, as many for the worse as for the
     # better (BUILD_NOTES.md, "A consensus of the window's encodings").
     config.model.initial_state_consensus_angle = 0.0
+    # Angles in radians, each adding a start to that fit: the window with its encodings
+    # further than the angle from its consensus line replaced. Every start is fitted and the
+    # lowest pixel cost on the conditioning frames is kept (so3jax/evaluate.py; evaluation
+    # only, needs initial_state_fit_steps; empty: one start).
+    config.model.initial_state_consensus_starts = ()
     # "lie_poisson" (the model) or the paper's baselines "lstm" and "neural_ode"
     # (so3jax/baselines.py; configs lstm.py and neural_ode.py).
     config.model.dynamics = "lie_poisson"
