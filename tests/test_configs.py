@@ -48,6 +48,12 @@ def test_the_pose_first_default_has_the_rigid_body_round_and_the_quickstart_no_r
     assert train.decoder_refit_spec_from_config(quickstart.get_config()) is None
 
 
+def test_the_pose_first_default_fits_the_state_from_a_consensus_start_too():
+    config = pose.get_config("nu_cube")
+    assert tuple(config.model.initial_state_consensus_starts) == (0.5,) and config.model.initial_state_fit_steps == 5
+    assert tuple(quickstart.get_config().model.initial_state_consensus_starts) == ()
+
+
 def test_a_bad_base_or_dataset_is_named():
     with pytest.raises(ValueError, match="must be one of"):
         methods.base_config("nope")

@@ -71,6 +71,14 @@ def get_config(preset: str = "uniform_prism"):
     # leaves it (the uniform prism's, nu prism's and custom box's unchanged; BUILD_NOTES.md,
     # "The reference of the majority").
     config.model.initial_state_symmetry_check = True
+    # Then a second start for the fit: the window with its encodings further than 0.5 rad
+    # from its consensus line replaced (so3jax/state_fit.py); both are fitted and the lower
+    # pixel cost on the conditioning frames is kept (so3jax/evaluate.py). Chosen on
+    # validation over four bodies' runs (uniform cube 5.40 -> 4.91, nu cube 3.85 -> 3.61,
+    # nu prism and custom box unchanged: 2 of 400 trajectories better, none worse; 0.3 ties
+    # it), then on the nu prism's training split against 0.3 (4.88 -> 4.69 against 4.70:
+    # none worse against one); BUILD_NOTES.md, "Consensus starts chosen by the pixels").
+    config.model.initial_state_consensus_starts = (0.5,)
     # After the fine-tuning, the decoder alone on the encoder's own rotations
     # (so3jax/decoder_refit.py; 515 s with the cores shared). Chosen on validation (nu prism, with the
     # state fitted to the pixels: floor 5.43, 5.21 and 4.93 at 3000, 6000 and 12000 steps,

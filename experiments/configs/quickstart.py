@@ -41,6 +41,9 @@ def get_config():
     # one quickstart checkpoint (2026-12-19), no validation or test trajectory changed: of a
     # two-frame window's split vote, the later frame's side wins (state_fit.agree_by_symmetries).
     config.model.initial_state_symmetry_check = False
+    # pose.py's consensus start: two encodings always agree with their own line, so with the
+    # quickstart's two-frame state it could never differ from the window's own start.
+    config.model.initial_state_consensus_starts = ()
     # The rollout's state fitted to the two conditioning frames' pixels at evaluation, as in
     # pose.py (so3jax/state_fit.py). Chosen on validation: evaluated on one quickstart
     # checkpoint, the 30-step MSE 44.38 -> 23.02 (README.md, "Two commands").
