@@ -159,12 +159,14 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
             _fit_to_conditioning_frames, spec, variables, frames[begin:first], inverse_inertia=inverse_inertia
         )
         if spec.initial_state_consensus_starts:
-            # The window's own start first, then one for each consensus angle; the lowest pixel cost wins.
-            consensus = [
-                state_fit.replace_by_consensus(window, a).rotations for a in spec.initial_state_consensus_starts
-            ]
-            fits = jax.vmap(fit)(state_from(jnp.stack([window, *consensus])))
-            chosen = jnp.argmin(jnp.where(jnp.isfinite(fits.cost), fits.cost, jnp.inf))  # the first on a tie
+            # The window's own start first, then one for each consensus angle; the lowest pixel
+            # cost wins. A consensus that replaced no encoding is the window's own start again,
+            # and stands aside (so rounding between the fits' lanes cannot pick it).
+            consensus = [state_fit.replace_by_consensus(window, a) for a in spec.initial_state_consensus_starts]
+            fits = jax.vmap(fit)(state_from(jnp.stack([window, *(c.rotations for c in consensus)])))
+            distinct = jnp.stack([jnp.asarray(True), *(jnp.any(c.outliers) for c in consensus)])
+            costs = jnp.where(distinct & jnp.isfinite(fits.cost), fits.cost, jnp.inf)
+            chosen = jnp.argmin(costs)  # the first of equal costs: the window's own start on a tie
             start = jax.tree.map(lambda x: x[chosen], fits.state)
         else:
             start = state_from(window)
@@ -251,37 +253,16 @@ class SplitEvaluation(NamedTuple):
     chosen_starts: np.ndarray | None = None
 
 
-def evaluate_split(
-    spec: model.ModelSpec,
-    variables,
-    images: np.ndarray,
-    mean_image: np.ndarray,
-    protocol: Protocol,
-    *,
-    chunk: int = 32,
-    description: str = "evaluate",
-    show_progress: bool = True,
-) -> SplitEvaluation:
-    """`rollout_trajectory` on every trajectory of a split, with the reference rows.
+def split_function(spec: model.ModelSpec, protocol: Protocol):
+    """The jitted ``vmap`` of one trajectory's rollout and rows, ``(variables, frames, mean_image)``.
 
-    Args:
-      spec: the model spec.
-      variables: ``{"params", "batch_stats"}``.
-      images: ``(N, T, h, w, 3)`` uint8 frames (a memmap is read chunk by chunk).
-      mean_image: ``(h, w, 3)`` mean training frame in [0, 1].
-      protocol: the scored frames; checked against ``T`` and the method.
-      chunk: trajectories per jitted call; the last chunk is padded, so one compile.
-      description: progress-bar label.
-      show_progress: draw a progress bar.
-
-    Returns:
-      The `SplitEvaluation`.
+    `evaluate_split` builds one a call; a caller that scores several splits of one run
+    passes one to each (``batched``), so that they share one compiled program (the chunks
+    have one shape) rather than compile it once a split.
     """
-    protocol.check(images.shape[1], conditioning_frames(spec))
     first, count = protocol.first_scored_frame, protocol.num_frames
-    mean_image = jnp.asarray(mean_image, jnp.float32)
 
-    def one(variables, raw_frames):
+    def one(variables, raw_frames, mean_image):
         frames = raw_frames.astype(jnp.float32) / 255.0
         rollout = rollout_trajectory(spec, variables, frames, protocol)
         scored = frames[first:count]
@@ -294,9 +275,43 @@ def evaluate_split(
         rotations = rollout.encoded_rotations, rollout.predicted_rotations, rollout.predicted_momenta
         return errors, *rotations, rollout.chosen_start
 
-    batched = jax.jit(jax.vmap(one, in_axes=(None, 0)))
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, None)))
+
+
+def evaluate_split(
+    spec: model.ModelSpec,
+    variables,
+    images: np.ndarray,
+    mean_image: np.ndarray,
+    protocol: Protocol,
+    *,
+    chunk: int = 32,
+    description: str = "evaluate",
+    show_progress: bool = True,
+    batched=None,
+) -> SplitEvaluation:
+    """`rollout_trajectory` on every trajectory of a split, with the reference rows.
+
+    Args:
+      spec: the model spec.
+      variables: ``{"params", "batch_stats"}``.
+      images: ``(N, T, h, w, 3)`` uint8 frames (a memmap is read chunk by chunk).
+      mean_image: ``(h, w, 3)`` mean training frame in [0, 1].
+      protocol: the scored frames; checked against ``T`` and the method.
+      chunk: trajectories per jitted call; the last chunk is padded, so one compile.
+      description: progress-bar label.
+      show_progress: draw a progress bar.
+      batched: `split_function` of this ``spec`` and ``protocol``, shared between calls
+        (default: built for this call).
+
+    Returns:
+      The `SplitEvaluation`.
+    """
+    protocol.check(images.shape[1], conditioning_frames(spec))
+    batched = split_function(spec, protocol) if batched is None else batched
+    mean_image = jnp.asarray(mean_image, jnp.float32)
     errors, encoded, predicted, momenta, chosen = chunked_map(
-        functools.partial(batched, variables), [images[:, :count]], chunk,
+        lambda block: batched(variables, block, mean_image), [images[:, : protocol.num_frames]], chunk,
         description=description, show_progress=show_progress,
     )  # fmt: skip
     return SplitEvaluation(

@@ -743,13 +743,14 @@ def evaluate_workdir(
     step, refit = run.step, run.refit
     mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
     rows, results, seconds = {}, {}, {}
+    batched = evaluate.split_function(spec, protocol)  # one compile for the three splits
     for split in ("train", "val", "test"):
         if not len(splits[split]):
             continue
         tick = time.perf_counter()
         results[split] = evaluate.evaluate_split(
             spec, variables, dataset.images[splits[split]], mean_image, protocol,
-            chunk=chunk, description=f"evaluate {split}", show_progress=show_progress,
+            chunk=chunk, description=f"evaluate {split}", show_progress=show_progress, batched=batched,
         )  # fmt: skip
         seconds[split] = round(time.perf_counter() - tick, 2)  # compilation included
         rows[split] = {name: evaluate.summarise(errors) for name, errors in results[split].per_step_mse.items()}

@@ -397,6 +397,23 @@ def test_evaluating_a_directory_without_a_run_names_what_is_missing(tmp_path):
     assert result.returncode != 0 and "config.json not found" in result.stderr
 
 
+def test_splits_sharing_one_compiled_function_score_as_each_alone():
+    spec = model.ModelSpec()
+    variables = model.init_variables(spec, key=jax.random.key(2))
+    shared = evaluate.split_function(spec, PROTOCOL)
+    for seed, num in ((0, 3), (1, 2)):  # two splits of different sizes through one function
+        images, mean_image = _images(num=num, seed=seed), np.full((28, 28, 3), 0.5, np.float32)
+        alone = evaluate.evaluate_split(spec, variables, images, mean_image, PROTOCOL, chunk=2, show_progress=False)
+        got = evaluate.evaluate_split(
+            spec, variables, images, mean_image, PROTOCOL, chunk=2, show_progress=False, batched=shared
+        )
+        for name, errors in alone.per_step_mse.items():
+            np.testing.assert_array_equal(got.per_step_mse[name], errors, err_msg=name)
+        np.testing.assert_array_equal(got.predicted_rotations, alone.predicted_rotations)
+        np.testing.assert_array_equal(got.chosen_starts, np.zeros(num, np.int32))
+    assert shared._cache_size() == 1  # one compile for both
+
+
 def test_a_context_encoder_blind_to_its_context_rolls_out_as_the_one_frame_model():
     from tests.test_model import _blind_to_context
 
