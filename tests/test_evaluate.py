@@ -297,7 +297,8 @@ def test_the_table_prints_the_run_with_reference_rows(evaluated_workdir):
     test_row = result["pixel_mse"]["test"]["prediction"]
     assert (
         "| Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step), encodings turned by J's symmetries "
-        "to agree) | " in table
+        "to agree, the fit's starts from the window's consensus at 0.3/0.5 rad too, the lowest pixel cost kept) | "
+        in table
     )
     assert f"{test_row['mean']:.2f} ± {test_row['std']:.2f}" in table
     assert "repeat last conditioning frame (reference)" in table and "mean training image (reference)" in table
