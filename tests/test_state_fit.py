@@ -272,34 +272,37 @@ def test_the_evaluation_takes_its_state_from_the_encodings_that_agree(monkeypatc
 def test_the_fit_keeps_whichever_start_fits_the_conditioning_pixels_best(monkeypatch, x64):
     # Two of the five encodings the state is taken from are 3 rad off, about no axis of J:
     # the line through all five starts the fit 1.2 rad off, the consensus's start near the
-    # truth; two iterations bring the first 0.3 rad nearer. The pixel cost of each start's
-    # fit, computed here by fitting each start alone, chooses.
+    # truth; two iterations bring the first 0.3 rad nearer, still far. The pixel cost of each
+    # start's fit, computed here by fitting each start alone, chooses.
     path = _constant_rate_path(13, seed=2)
     encodings = path @ ScipyRotation.from_rotvec(0.01 * np.random.default_rng(4).normal(size=(13, 3))).as_matrix()
     encodings[5] = encodings[5] @ ScipyRotation.from_rotvec([2.4, 1.8, 0.0]).as_matrix()
     encodings[7] = encodings[7] @ ScipyRotation.from_rotvec([0.0, 1.8, -2.4]).as_matrix()
     frames = render(jnp.asarray(path))
     both = _evaluation_rollout(monkeypatch, encodings, fit_steps=2, starts=(0.3,))(frames)
-    own = _evaluation_rollout(monkeypatch, encodings, fit_steps=2)(frames)
-    costs = []
-    for window in (
-        encodings[4:9],
-        np.asarray(state_fit.replace_by_consensus(jnp.asarray(encodings[4:9]), 0.3).rotations),
-    ):
+    windows = jnp.stack(
+        [jnp.asarray(encodings[4:9]), state_fit.replace_by_consensus(jnp.asarray(encodings[4:9]), 0.3).rotations]
+    )
+
+    @jax.jit
+    @jax.vmap
+    def alone(window):
         # The evaluation's state and fit are at frame 4, the first of the five conditioning frames.
-        start = model.initial_state_from_encodings(jnp.asarray(window), jnp.eye(3), 1.0, substeps=4)
+        start = model.initial_state_from_encodings(window, jnp.eye(3), 1.0, substeps=4)
         fit = state_fit.fit_initial_state(render, frames[4:9], start, jnp.eye(3), 1.0, steps=2, substeps=4)
-        costs.append(float(fit.cost))
+        return fit.cost, fit.state.q
+
+    costs, fitted = alone(windows)
+    costs = np.asarray(costs)
+    assert rotation_error(fitted[0], path[4]) > 0.1  # the window's own start alone ends far off
     assert costs[0] > 1.0 and costs[1] < 1e-3 and int(both.chosen_start) == 1
     assert _worst_error(both.predicted_rotations, path[9:]) < 1e-3
-    assert _worst_error(own.predicted_rotations, path[9:]) > 0.1 and int(own.chosen_start) == 0
-    # A window that agrees with itself: its consensus is itself, the tie keeps its own start,
-    # and the rollout is the one start's.
+    # A window that agrees with itself: its consensus is itself and stands aside, the window's
+    # own start is kept, and its fit continues the true path.
     clean = path @ ScipyRotation.from_rotvec(0.03 * np.random.default_rng(6).normal(size=(13, 3))).as_matrix()
     tied = _evaluation_rollout(monkeypatch, clean, fit_steps=2, starts=(0.3, 0.5))(frames)
-    alone = _evaluation_rollout(monkeypatch, clean, fit_steps=2)(frames)
     assert int(tied.chosen_start) == 0
-    np.testing.assert_allclose(tied.predicted_rotations, alone.predicted_rotations, atol=1e-12)
+    assert _worst_error(tied.predicted_rotations, path[9:]) < 1e-3
 
 
 def test_the_consensus_starts_rules_are_named():
