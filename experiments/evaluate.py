@@ -2,7 +2,7 @@
 
     python -m experiments.evaluate --workdir=runs/cpu/uniform_prism/model [--checkpoint=best]
         [--initial_state_fit_steps=N] [--[no]initial_state_symmetry_check] [--initial_state_consensus_angle=RAD]
-        [--initial_state_consensus_starts=RAD,...]
+        [--initial_state_consensus_starts=RAD,...|none]
 
 Scores the train and test splits with the paper's 30-step rollout protocol (the frames
 are in so3jax/evaluate.py's docstring), writes ``DIR/eval.json`` and ``DIR/figures/``

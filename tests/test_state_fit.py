@@ -256,13 +256,19 @@ def test_gross_misses_near_no_half_turn_are_replaced_by_the_line_through_the_oth
     )
 
 
-def test_the_evaluation_takes_its_state_from_the_encodings_that_agree(monkeypatch, x64):
-    # Two of the five encodings the state is taken from are 2 rad off, about no axis of J.
+def _path_with_two_misses(scale):
+    """A constant-rate path of 13 frames, its encodings 0.01 rad off but frames 5 and 7, which
+    are turned by ``2 scale`` rad about axes of no symmetry of J; and its rendered frames."""
     path = _constant_rate_path(13, seed=2)
     encodings = path @ ScipyRotation.from_rotvec(0.01 * np.random.default_rng(4).normal(size=(13, 3))).as_matrix()
-    encodings[5] = encodings[5] @ ScipyRotation.from_rotvec([1.6, 1.2, 0.0]).as_matrix()
-    encodings[7] = encodings[7] @ ScipyRotation.from_rotvec([0.0, 1.2, -1.6]).as_matrix()
-    frames = render(jnp.asarray(path))
+    encodings[5] = encodings[5] @ ScipyRotation.from_rotvec(scale * np.array([1.6, 1.2, 0.0])).as_matrix()
+    encodings[7] = encodings[7] @ ScipyRotation.from_rotvec(scale * np.array([0.0, 1.2, -1.6])).as_matrix()
+    return path, encodings, render(jnp.asarray(path))
+
+
+def test_the_evaluation_takes_its_state_from_the_encodings_that_agree(monkeypatch, x64):
+    # Two of the five encodings the state is taken from are 2 rad off, about no axis of J.
+    path, encodings, frames = _path_with_two_misses(1.0)
     agreed = _evaluation_rollout(monkeypatch, encodings, fit_steps=0, consensus_angle=0.3)(frames)
     averaged = _evaluation_rollout(monkeypatch, encodings, fit_steps=0)(frames)
     assert _worst_error(agreed.predicted_rotations, path[9:]) < 0.05
@@ -274,11 +280,7 @@ def test_the_fit_keeps_whichever_start_fits_the_conditioning_pixels_best(monkeyp
     # the line through all five starts the fit 1.2 rad off, the consensus's start near the
     # truth; two iterations bring the first 0.3 rad nearer, still far. The pixel cost of each
     # start's fit, computed here by fitting each start alone, chooses.
-    path = _constant_rate_path(13, seed=2)
-    encodings = path @ ScipyRotation.from_rotvec(0.01 * np.random.default_rng(4).normal(size=(13, 3))).as_matrix()
-    encodings[5] = encodings[5] @ ScipyRotation.from_rotvec([2.4, 1.8, 0.0]).as_matrix()
-    encodings[7] = encodings[7] @ ScipyRotation.from_rotvec([0.0, 1.8, -2.4]).as_matrix()
-    frames = render(jnp.asarray(path))
+    path, encodings, frames = _path_with_two_misses(1.5)
     both = _evaluation_rollout(monkeypatch, encodings, fit_steps=2, starts=(0.3,))(frames)
     windows = jnp.stack(
         [jnp.asarray(encodings[4:9]), state_fit.replace_by_consensus(jnp.asarray(encodings[4:9]), 0.3).rotations]

@@ -103,8 +103,8 @@ def get_config(preset: str = "uniform_prism"):
     # trajectory cannot follow the decoder's pose bias as windows of 24 did. Chosen on
     # validation against the windows of 24 from the middle: the uniform prism's 30-step MSE
     # 5.05 -> 4.17 and the custom box's 4.53 -> 3.95; the nu prism's 5.13 -> 4.44 and the
-    # uniform cube's 5.92 -> 5.40 since, the nu cube not yet rerun; the round 188 s on the
-    # nu prism (BUILD_NOTES.md, "The whole-trajectory round from the labels, the default").
+    # uniform cube's 5.92 -> 5.40 and the nu cube's 4.29 -> 3.85 since; the round 188 s on
+    # the nu prism (BUILD_NOTES.md, "The whole-trajectory round from the labels, the default").
     config.decoder_refit.rigid_window = 100
     config.decoder_refit.rigid_start = "labels"
     config.decoder_refit.rigid_stride = 4
