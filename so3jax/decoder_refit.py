@@ -52,7 +52,19 @@ to the ends of a long window, leaves the pixel fit's basin (the custom box's win
 frames: a tenth of their frames ended over 0.16 rad off), which the fit through every
 encoding does not, nor the labels' path, at a small part of that fit's cost. Each round's
 labels are cached (``rigid_K.npz``, K from 0) before its first step, so a resumed refit
-continues the same round.
+continues the same round; the last round's stay when the refit finishes.
+
+**The encoder's regression onto the last round's paths.** The rounds' labels are nearer the
+truth than the encodings are (on the custom box 0.012 rad on average, where its encoder's
+are 0.046 rad off), and the decoder the rounds train draws each view at its label, while
+the evaluation decodes, and starts its state from, the encodings. So ``encoder_steps``
+steps can follow the rounds: the encoder alone regresses onto the last round's labels with
+the chordal loss of `so3jax.pose_init.amortise` (``encoder_step`` of
+`so3jax.pose_init.make_amortise_step`, ``batch`` frames a step, Adam from
+``encoder_learning_rate`` on a cosine decay to 1 % of it), starting from the fine-tuned
+encoder, which is also what the rounds' encodings are of. The decoder and ``J`` are left as
+the rounds leave them. The regression is a few minutes: interrupted, it starts again from
+its first step, to the same result (the decoder's phases before it are saved).
 """
 
 import dataclasses
@@ -69,12 +81,15 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from so3jax import atomic, dynamics, evaluate, inertia, model, pose_init, so3, state_fit, trajectory_fit
+from so3jax import alignment, atomic, dynamics, evaluate, inertia, model, pose_init, so3, state_fit, trajectory_fit
 
 REFIT_DIR = "decoder_refit"
 _ENCODINGS, _STATE, _DECODER, _REPORT = "encodings.npz", "state.msgpack", "decoder.msgpack", "report.json"
+_ENCODER = "encoder.msgpack"  # the encoder after its regression onto the last round's labels
 _FIGURES = ("steps", "seconds", "mse", "start", "decoder")  # a finished refit's entries of report.json
 _ROUNDS = "rigid_rounds"  # and, with rigid-body rounds, each round's figures
+_ENCODER_FIGURES = "encoder_regression"  # and, with encoder steps, the regression's
+_ENCODER_SETTINGS = ("encoder_steps", "encoder_learning_rate")
 STATE_FRAMES = 5  # encodings at a window's middle that its start is taken from
 RIGID_STARTS = ("middle", "trajectory", "labels")  # where a window's state starts (module docstring)
 LABEL_FIT_STRIDE, LABEL_FIT_STEPS = 4, 6  # `label_starts`' fit to the labels' rotations
@@ -105,8 +120,12 @@ class RefitSpec:
       rigid_fit_steps: Levenberg-Marquardt iterations of a window's fit.
       rigid_max_angle: a window whose fitted path ends further than this from its
         encodings (radians, the median over its frames) keeps its encodings.
-      rigid_start: a window's start, from its five middle encodings (``"middle"``) or a
-        rigid-body rollout through all of them (``"trajectory"``).
+      rigid_start: a window's start, from its five middle encodings (``"middle"``), a
+        rigid-body rollout through all of them (``"trajectory"``) or the pose-first
+        stage's labels (``"labels"``).
+      encoder_steps: Adam steps of the encoder's regression onto the last round's labels
+        after the rounds (module docstring; 0: none; needs ``rigid_rounds >= 1``).
+      encoder_learning_rate: its peak step size (cosine decay to 1 % of it).
     """
 
     steps: int = 3000
@@ -121,9 +140,11 @@ class RefitSpec:
     rigid_fit_steps: int = 3
     rigid_max_angle: float = 0.3
     rigid_start: str = "middle"
+    encoder_steps: int = 0
+    encoder_learning_rate: float = 3e-4
 
     def __post_init__(self):
-        for name in ("steps", "rigid_rounds", "rigid_fit_steps"):
+        for name in ("steps", "rigid_rounds", "rigid_fit_steps", "encoder_steps"):
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
                 raise ValueError(f"RefitSpec.{name} must be a non-negative integer, got {value!r}")
@@ -133,10 +154,15 @@ class RefitSpec:
                 raise ValueError(f"RefitSpec.{name} must be a positive integer, got {value!r}")
         if not (isinstance(self.rigid_window, int) and self.rigid_window >= STATE_FRAMES):
             raise ValueError(f"RefitSpec.rigid_window must be an integer >= {STATE_FRAMES}, got {self.rigid_window!r}")
-        for name in ("learning_rate", "rigid_learning_rate"):
+        for name in ("learning_rate", "rigid_learning_rate", "encoder_learning_rate"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"RefitSpec.{name} must be finite and positive, got {value!r}")
+        if self.encoder_steps and not self.rigid_rounds:
+            raise ValueError(
+                "RefitSpec.encoder_steps regresses the encoder onto the last rigid-body round's labels: "
+                "it needs rigid_rounds >= 1"
+            )
         if not 0 < self.rigid_max_angle <= np.pi:
             raise ValueError(f"RefitSpec.rigid_max_angle must be in (0, pi] radians, got {self.rigid_max_angle!r}")
         if self.rigid_start not in RIGID_STARTS:
@@ -144,7 +170,7 @@ class RefitSpec:
 
     @property
     def total_steps(self) -> int:
-        """The refit's steps and every round's."""
+        """The decoder's steps: the refit's and every round's (the encoder's regression follows them)."""
         return self.steps + self.rigid_rounds * self.rigid_steps
 
 
@@ -519,15 +545,27 @@ def _settings(spec: RefitSpec, start: str, train_images: np.ndarray) -> dict:
 _BASE_SETTINGS = ("steps", "batch", "learning_rate", "checkpoint_every", "start", "train_shape")
 
 
-def _continues(finished: dict, settings: dict) -> bool:
-    """Whether a refit finished under ``finished`` is the start of one under ``settings``."""
+def _continues(finished: dict, settings: dict, cache_dir: pathlib.Path) -> bool:
+    """Whether a refit finished under ``finished`` is the start of one under ``settings``.
+
+    The decoder's phases never see the encoder's regression (it follows them, from the
+    fine-tuned encoder), so a finished refit continues with more rounds whatever its
+    regression was, and with the same rounds when only the regression differs, if the last
+    round's labels it regresses onto are still there.
+    """
     if any(finished.get(name) != settings[name] for name in _BASE_SETTINGS):
         return False
     if finished.get("rigid_rounds", 0) == 0:
         return True
     rounds = [name for name in settings if name.startswith("rigid_") and name != "rigid_rounds"]
-    return finished["rigid_rounds"] < settings["rigid_rounds"] and all(
-        finished.get(name) == settings[name] for name in rounds
+    if not all(finished.get(name) == settings[name] for name in rounds):
+        return False
+    if finished["rigid_rounds"] < settings["rigid_rounds"]:
+        return True
+    return (
+        finished["rigid_rounds"] == settings["rigid_rounds"]
+        and any(finished.get(name) != settings[name] for name in _ENCODER_SETTINGS)
+        and _rigid_labels_path(cache_dir, settings["rigid_rounds"] - 1).is_file()
     )
 
 
@@ -539,7 +577,7 @@ def _read_decoder(path: pathlib.Path, variables: model.Variables) -> dict:
 
 # Settings added after reports were first written, with the value that reports without
 # them were made under: such a report reads as made under that value.
-_ADDED_SETTINGS = {"rigid_start": "middle"}
+_ADDED_SETTINGS = {"rigid_start": "middle", "encoder_steps": 0, "encoder_learning_rate": 3e-4}
 
 
 def _read_report(cache_dir: pathlib.Path) -> dict:
@@ -595,7 +633,7 @@ def refit_decoder(
     if report.get("settings") == settings and (applied := apply(cache_dir, variables)) is not None:
         return applied
     resumable = report.get("settings") == settings
-    if not resumable and "decoder" in report and _continues(report["settings"], settings) and write:
+    if not resumable and "decoder" in report and _continues(report["settings"], settings, cache_dir) and write:
         # More rounds after a finished refit: its decoder at its last step is where the new
         # rounds start (a round starts Adam afresh), so the result is a straight run's.
         finished = report["settings"]
@@ -611,10 +649,12 @@ def refit_decoder(
             "state": flax.serialization.to_state_dict(saved),
             "seconds": float(report["seconds"]),
             "rounds": json.dumps(report.get(_ROUNDS, [])).encode(),
+            **({} if report.get("mse") is None else {"mse": float(report["mse"])}),
         }
         atomic.write_bytes(cache_dir / _STATE, flax.serialization.msgpack_serialize(payload))
         atomic.write_text(cache_dir / _REPORT, json.dumps({"settings": settings}, indent=2) + "\n")
-        log(f"decoder refit: continuing the finished refit of {cache_dir} ({done} steps) with more rigid-body rounds")
+        more = "rigid-body rounds" if done < spec.total_steps else "the encoder's regression"
+        log(f"decoder refit: continuing the finished refit of {cache_dir} ({done} steps) with {more}")
         resumable = True
     if report and not resumable:
         log(f"decoder refit: {cache_dir} was made from other settings or another checkpoint; starting it afresh")
@@ -643,7 +683,7 @@ def refit_decoder(
         "batch_stats": decoder_stats,
         "opt_state": template_optimizer.init(decoder_params),
     }
-    seconds_before, rounds = 0.0, []
+    seconds_before, rounds, saved_mse = 0.0, [], None
     state_path = cache_dir / _STATE
     if resumable and state_path.is_file():
         saved = flax.serialization.msgpack_restore(state_path.read_bytes())
@@ -651,6 +691,7 @@ def refit_decoder(
         state["step"] = int(saved["state"]["step"])
         seconds_before = float(saved["seconds"])
         rounds = list(json.loads(saved.get("rounds", b"[]")))
+        saved_mse = saved.get("mse")
         log(f"decoder refit: resumed from step {state['step']} of {spec.total_steps}")
     losses = []
     params, stats, opt_state, done = state["params"], state["batch_stats"], state["opt_state"], state["step"]
@@ -660,6 +701,7 @@ def refit_decoder(
         (spec.steps + index * spec.rigid_steps, spec.rigid_steps, spec.rigid_learning_rate, index)
         for index in range(spec.rigid_rounds)
     ]
+    last_labels = None  # the last round's labels, once its phase runs here
     starts = None  # the rounds' windows' starts: the encodings are the same every round
     through_encodings = 0  # of the "labels" starts, those taken from the encodings instead
     for begin, length, peak, round_index in phases:
@@ -737,29 +779,129 @@ def refit_decoder(
         if round_index is not None:
             tail = [value for step, value in losses if step >= begin + length - 100 and step < begin + length]
             rounds[round_index]["mse"] = float(np.mean(tail)) if tail else None
+            last_labels = inputs
+            if spec.encoder_steps and write and done == spec.total_steps:
+                # The decoder's phases are done: saved, so an interrupted regression starts from here.
+                saved = {"step": done, "params": params, "batch_stats": stats, "opt_state": opt_state}
+                payload = {
+                    "state": flax.serialization.to_state_dict(jax.device_get(saved)),
+                    "seconds": seconds_before + time.perf_counter() - tick,
+                    "rounds": json.dumps(rounds).encode(),
+                    "mse": rounds[round_index]["mse"],
+                }
+                atomic.write_bytes(state_path, flax.serialization.msgpack_serialize(payload))
     progress.close()
     refitted = _with_decoder(variables, jax.device_get(params), jax.device_get(stats))
+    regression = None
+    if spec.encoder_steps:
+        if last_labels is None:  # the rounds were done before: their last labels are on disk
+            with np.load(_rigid_labels_path(cache_dir, spec.rigid_rounds - 1)) as stored:
+                last_labels = stored["rotations"]
+        refitted, regression = regress_encoder(
+            spec, model_spec, refitted, train_images, last_labels, rotations,
+            key=jax.random.fold_in(key, spec.total_steps), show_progress=show_progress,
+        )  # fmt: skip
     tail = [value for step, value in losses if step >= spec.total_steps - 100]
     figures = {
         "steps": spec.steps,
         "seconds": round(seconds_before + time.perf_counter() - tick, 1),
-        "mse": float(np.mean(tail)) if tail else None,
+        # Resumed (or continued) after the decoder's last step: its saved figure.
+        "mse": float(np.mean(tail)) if tail else saved_mse,
         "start": settings["start"],
         "decoder": fingerprint(refitted),
     }
     if spec.rigid_rounds:
         figures[_ROUNDS] = rounds
+    if regression is not None:
+        figures[_ENCODER_FIGURES] = regression
     if write:
         decoder = {"params": refitted["params"]["decoder"], "batch_stats": refitted["batch_stats"]["decoder"]}
         atomic.write_bytes(
             decoder_path, flax.serialization.msgpack_serialize(flax.serialization.to_state_dict(decoder))
         )
+        encoder_path = cache_dir / _ENCODER
+        if regression is not None:
+            encoder = {"params": refitted["params"]["encoder"], "batch_stats": refitted["batch_stats"]["encoder"]}
+            atomic.write_bytes(
+                encoder_path, flax.serialization.msgpack_serialize(flax.serialization.to_state_dict(encoder))
+            )
+        else:
+            encoder_path.unlink(missing_ok=True)
         atomic.write_text(cache_dir / _REPORT, json.dumps({**figures, "settings": settings}, indent=2) + "\n")
         state_path.unlink(missing_ok=True)
-        for index in range(spec.rigid_rounds):
+        for index in range(spec.rigid_rounds - 1):  # the last round's stay: a regression may read them
             _rigid_labels_path(cache_dir, index).unlink(missing_ok=True)
     log(f"decoder refit: {spec.total_steps} steps in {figures['seconds']:.0f} s, MSE {figures['mse']}")
     return refitted, figures
+
+
+def regress_encoder(
+    spec: RefitSpec,
+    model_spec: model.ModelSpec,
+    variables: model.Variables,
+    train_images: np.ndarray,
+    labels: np.ndarray,
+    encodings: np.ndarray,
+    *,
+    key: jax.Array,
+    show_progress: bool = False,
+) -> tuple[model.Variables, dict]:
+    """The encoder alone regressed onto a round's labels (module docstring).
+
+    Args:
+      spec: ``encoder_steps``, ``encoder_learning_rate`` and ``batch``.
+      model_spec: the model's spec.
+      variables: model variables; the encoder starts from theirs, the rest stay.
+      train_images: ``(N, T, H, W, 3)`` uint8 training frames.
+      labels: ``(N, T - c, 3, 3)`` rotations of frames ``c ..`` (``c =
+        model_spec.context_frames``, as the refit's encodings).
+      encodings: ``(N, T - c, 3, 3)`` the encoder's rotations of the same frames before
+        the regression.
+      key: PRNG key; step ``i`` draws its frames with ``fold_in(key, i)``.
+      show_progress: progress bar.
+
+    Returns:
+      ``(variables, figures)``: the variables with the regressed encoder and its batch
+      statistics, and ``{"steps", "seconds", "rotation_loss_rad", "to_labels_before_rad",
+      "to_labels_after_rad"}``: the last 100 steps' mean angle to the targets (training
+      mode), and the mean angle between every frame's encoding (inference mode) and its
+      label before and after.
+    """
+    tick = time.perf_counter()
+    context = model_spec.context_frames
+    if labels.shape != encodings.shape or labels.shape[:2] != (train_images.shape[0], train_images.shape[1] - context):
+        raise ValueError(
+            f"labels {labels.shape} and encodings {encodings.shape} must be those of frames {context}.. of the "
+            f"training frames {train_images.shape}"
+        )
+    # The amortise step draws frames c.. only: the first c targets are placeholders.
+    targets = np.concatenate([np.repeat(labels[:, :1], context, axis=1), labels], axis=1)
+    amortise_spec = pose_init.PoseInitSpec(
+        amortise_steps=0, amortise_encoder_steps=spec.encoder_steps, amortise_batch=spec.batch,
+        amortise_learning_rate=spec.encoder_learning_rate,
+    )  # fmt: skip
+    step = pose_init.make_amortise_step(amortise_spec, model_spec, variables, train_images, targets)
+    params, batch_stats, opt_state = step.start(variables)
+    angles = []
+    for index in tqdm(range(spec.encoder_steps), desc="encoder regression", unit="step", disable=not show_progress):
+        params, batch_stats, opt_state, angle = step.encoder_step(
+            params, batch_stats, opt_state, jax.random.fold_in(key, index)
+        )
+        if index >= spec.encoder_steps - 100:
+            angles.append(float(angle))
+    regressed = {
+        "params": {**variables["params"], "encoder": jax.device_get(params["encoder"])},
+        "batch_stats": {**variables["batch_stats"], "encoder": jax.device_get(batch_stats["encoder"])},
+    }
+    after = pose_init.encode_trajectories(model_spec, regressed, train_images)
+    figures = {
+        "steps": spec.encoder_steps,
+        "seconds": round(time.perf_counter() - tick, 1),
+        "rotation_loss_rad": float(np.mean(angles)),
+        "to_labels_before_rad": float(np.mean(alignment.angles_between(encodings, labels))),
+        "to_labels_after_rad": float(np.mean(alignment.angles_between(after, labels))),
+    }
+    return regressed, figures
 
 
 def apply(cache_dir: pathlib.Path, variables: model.Variables) -> tuple[model.Variables, dict] | None:
@@ -784,6 +926,18 @@ def apply(cache_dir: pathlib.Path, variables: model.Variables) -> tuple[model.Va
         return None
     decoder = _read_decoder(decoder_path, variables)
     refitted = _with_decoder(variables, decoder["params"], decoder["batch_stats"])
+    if _ENCODER_FIGURES in figures:
+        encoder_path = cache_dir / _ENCODER
+        if not encoder_path.is_file():
+            return None
+        target = {"params": variables["params"]["encoder"], "batch_stats": variables["batch_stats"]["encoder"]}
+        encoder = flax.serialization.from_state_dict(
+            target, flax.serialization.msgpack_restore(encoder_path.read_bytes())
+        )
+        refitted = {
+            "params": {**refitted["params"], "encoder": encoder["params"]},
+            "batch_stats": {**refitted["batch_stats"], "encoder": encoder["batch_stats"]},
+        }
     if fingerprint(refitted) != figures["decoder"]:
         return None
     return refitted, figures
@@ -794,4 +948,4 @@ def finished_report(cache_dir: pathlib.Path) -> dict | None:
     report = _read_report(pathlib.Path(cache_dir))
     if "decoder" not in report:
         return None
-    return {name: report[name] for name in _FIGURES + (_ROUNDS,) if name in report}
+    return {name: report[name] for name in _FIGURES + (_ROUNDS, _ENCODER_FIGURES) if name in report}

@@ -617,19 +617,23 @@ def _axis_overlays(dataset, encoded, aligned_true, latent, image_size: int):
 PAPER_LATENT_WEIGHTS = {"latent_rotation": 1.0, "latent_momentum": 1.0, "energy": 0.1}
 
 
-def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0, refit_rounds: int = 0) -> str:
+def method_label(
+    spec: model.ModelSpec, config, *, refit_steps: int = 0, refit_rounds: int = 0, refit_encoder_steps: int = 0
+) -> str:
     """A table row's name: the dynamics, the ablation, the departures from the paper, the leak.
 
     The departures named: a decoder other than the mirror, Fourier features of the
     decoder's input, its hidden widths, latent-term weights other than the paper's, a
     context encoder, an initial state from more than two frames, that state fitted to the
-    conditioning frames' pixels, a decoder refit, and a window-length curriculum.
+    conditioning frames' pixels, a decoder refit (and its encoder's regression), and a
+    window-length curriculum.
 
     Args:
       spec: the run's model spec.
       config: the run's config.
       refit_steps: the steps of the decoder refit applied to the evaluated variables (0: none).
       refit_rounds: its rigid-body rounds (`so3jax.decoder_refit`).
+      refit_encoder_steps: the steps of its encoder's regression onto the last round's labels.
 
     Returns:
       The label.
@@ -669,6 +673,8 @@ def method_label(spec: model.ModelSpec, config, *, refit_steps: int = 0, refit_r
         if refit_rounds:
             refit += f" and {refit_rounds} rigid-body round{'s' if refit_rounds != 1 else ''}"
         variants.append(refit)
+    if refit_encoder_steps > 0:
+        variants.append(f"the encoder regressed onto the last round's paths ({refit_encoder_steps} steps)")
     if config.recipe.get("seq_len_curriculum", ""):
         variants.append(f"window curriculum {config.recipe.seq_len_curriculum}")
     if variants:
@@ -777,6 +783,7 @@ def evaluate_workdir(
                 config,
                 refit_steps=0 if refit is None else int(refit["steps"]),
                 refit_rounds=0 if refit is None else len(refit.get("rigid_rounds", [])),
+                refit_encoder_steps=0 if refit is None else int(refit.get("encoder_regression", {}).get("steps", 0)),
             ),
             "dynamics": spec.dynamics,
             "without_dynamics_loss": float(config.loss_weights.dyn) == 0.0,
@@ -802,10 +809,15 @@ def evaluate_workdir(
         },
         "splits": {name: int(len(index)) for name, index in splits.items()},
         "checkpoint": {"which": checkpoint, "step": step},
-        # The decoder refitted alone after the fine-tuning (so3jax.decoder_refit), if applied.
+        # The decoder refitted alone after the fine-tuning (so3jax.decoder_refit), its rounds
+        # and its encoder's regression, if applied.
         "decoder_refit": None
         if refit is None
-        else {name: refit[name] for name in ("steps", "seconds", "mse", "rigid_rounds") if name in refit},
+        else {
+            name: refit[name]
+            for name in ("steps", "seconds", "mse", "rigid_rounds", "encoder_regression")
+            if name in refit
+        },
         "budget": {
             "train_steps": step,
             "batch_size": int(config.training.batch_size),

@@ -284,13 +284,14 @@ def decoder_refit_spec_from_config(config: ml_collections.ConfigDict) -> decoder
         ("rigid_window", "rigid_window", decoder_refit.STATE_FRAMES),
         ("rigid_stride", "rigid_stride", 1),
         ("rigid_fit_steps", "rigid_fit_steps", 0),
+        ("encoder_steps", "encoder_steps", 0),
     ):
         value = fields.get(field, getattr(defaults, name))
         if not (isinstance(value, int) and not isinstance(value, bool) and value >= minimum):
             kind = {0: "a non-negative integer", 1: "a positive integer"}.get(minimum, f"an integer >= {minimum}")
             raise ValueError(f"config.decoder_refit.{field} must be {kind}, got {value!r}")
         values[name] = value
-    for field in ("learning_rate", "rigid_learning_rate"):
+    for field in ("learning_rate", "rigid_learning_rate", "encoder_learning_rate"):
         rate = fields.get(field, getattr(defaults, field))
         if not (isinstance(rate, int | float) and not isinstance(rate, bool) and math.isfinite(rate) and rate > 0):
             raise ValueError(f"config.decoder_refit.{field} must be finite and positive, got {rate!r}")
@@ -305,6 +306,12 @@ def decoder_refit_spec_from_config(config: ml_collections.ConfigDict) -> decoder
         choices = f"{', '.join(others)} or {last}"
         raise ValueError(f"config.decoder_refit.rigid_start must be {choices}, got {start!r}")
     values["rigid_start"] = start
+    if values["encoder_steps"] and not values["rigid_rounds"]:
+        raise ValueError(
+            f"config.decoder_refit.encoder_steps={values['encoder_steps']} regresses the encoder onto the last "
+            "rigid-body round's labels, but config.decoder_refit.rigid_rounds is 0: set rigid_rounds >= 1 or "
+            "encoder_steps = 0"
+        )
     if values["steps"] == 0 and values["rigid_rounds"] == 0:
         return None
     return decoder_refit.RefitSpec(**values)

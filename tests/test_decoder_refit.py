@@ -146,7 +146,8 @@ def test_rigid_body_rounds_train_on_windows_fitted_through_the_refit_s_decoder_a
     )
     (round_figures,) = figures["rigid_rounds"]
     assert round_figures["windows"] == 3 * 2 and np.isfinite(round_figures["mse"])  # windows at frames 0 and 1
-    assert not list((tmp_path / "straight").glob("rigid_*.npz"))  # a finished refit keeps its result only
+    # A finished refit keeps its result, and its last round's labels for a regression of the encoder.
+    assert [path.name for path in (tmp_path / "straight").glob("rigid_*.npz")] == ["rigid_0.npz"]
 
     # Killed in the round, after its labels and the step-4 save: the rerun resumes there.
     _killed_after_saving(
@@ -238,6 +239,18 @@ def test_a_run_refits_its_decoder_and_evaluation_restores_it(tiny_dataset, tmp_p
         ("rigid_learning_rate", 0.0, "config.decoder_refit.rigid_learning_rate must be finite and positive, got 0.0"),
         ("rigid_max_angle", 4.0, "config.decoder_refit.rigid_max_angle must be in (0, pi] radians, got 4.0"),
         ("rigid_max_angle", 0, "config.decoder_refit.rigid_max_angle must be in (0, pi] radians, got 0"),
+        ("encoder_steps", -2, "config.decoder_refit.encoder_steps must be a non-negative integer, got -2"),
+        (
+            "encoder_learning_rate",
+            -1e-3,
+            "config.decoder_refit.encoder_learning_rate must be finite and positive, got -0.001",
+        ),
+        (
+            "encoder_steps",
+            10,
+            "config.decoder_refit.encoder_steps=10 regresses the encoder onto the last rigid-body round's labels, "
+            "but config.decoder_refit.rigid_rounds is 0",
+        ),
         (
             "rigid_start",
             "ends",
@@ -346,3 +359,101 @@ def test_a_labels_start_without_the_pose_first_stage_is_named_before_work_starts
         config.decoder_refit.rigid_start = "labels"
     with pytest.raises(ValueError, match=r"rigid_start='labels' .* needs config\.pose_init\.enabled"):
         train.validate_config(config)
+
+
+def test_the_encoder_s_regression_fits_each_frame_to_its_own_label():
+    # A two-frame encoder: the labels are of frames 1.., and each frame must learn its own
+    # (random rotations, so a label one frame off is as far as any other).
+    spec = model.ModelSpec(encoder_context=2)
+    variables = jax.device_get(jax.jit(lambda key: model.init_variables(spec, key=key))(jax.random.key(0)))
+    frames = np.random.default_rng(0).integers(0, 256, (3, 6, 28, 28, 3), dtype=np.uint8)
+    encodings = pose_init.encode_trajectories(spec, variables, frames)
+    labels = ScipyRotation.random(15, random_state=3).as_matrix().astype(np.float32).reshape(3, 5, 3, 3)
+    refit = decoder_refit.RefitSpec(rigid_rounds=1, batch=15, encoder_steps=60, encoder_learning_rate=3e-3)
+    regressed, figures = decoder_refit.regress_encoder(
+        refit, spec, variables, frames, labels, encodings, key=jax.random.key(1)
+    )
+    after = pose_init.encode_trajectories(spec, regressed, frames)
+    angles = ScipyRotation.from_matrix(
+        (np.swapaxes(after, -1, -2) @ labels).reshape(-1, 3, 3).astype(np.float64)
+    ).magnitude()
+    assert figures["steps"] == 60 and figures["to_labels_before_rad"] > 1.5
+    np.testing.assert_allclose(figures["to_labels_after_rad"], angles.mean(), rtol=1e-5)
+    assert angles.mean() < 0.4
+    shifted = ScipyRotation.from_matrix((np.swapaxes(after[:, 1:], -1, -2) @ labels[:, :-1]).reshape(-1, 3, 3))
+    assert shifted.magnitude().mean() > 1.5
+    for name in ("decoder", "inertia"):
+        assert _leaves_equal(regressed["params"][name], variables["params"][name])
+    assert _leaves_equal(regressed["batch_stats"]["decoder"], variables["batch_stats"]["decoder"])
+    with pytest.raises(ValueError, match="must be those of frames 1.. of the training frames"):
+        decoder_refit.regress_encoder(refit, spec, variables, frames, labels[:, 1:], encodings, key=jax.random.key(1))
+
+
+def test_the_encoder_regresses_after_the_rounds_resumes_continues_and_is_applied(start, tmp_path, monkeypatch):
+    spec, variables, frames = start
+    refit = decoder_refit.RefitSpec(
+        steps=2, batch=4, learning_rate=3e-3, checkpoint_every=2, rigid_rounds=1, rigid_steps=2, rigid_window=5,
+        rigid_stride=2, rigid_fit_steps=1, rigid_max_angle=np.pi, encoder_steps=3, encoder_learning_rate=1e-3,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="encoder_steps regresses the encoder .* needs rigid_rounds >= 1"):
+        dataclasses.replace(refit, rigid_rounds=0)
+    key = jax.random.key(5)
+    straight, figures = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=key, cache_dir=tmp_path / "straight", show_progress=False
+    )
+    without, without_figures = decoder_refit.refit_decoder(
+        dataclasses.replace(refit, encoder_steps=0), spec, variables, frames, key=key,
+        cache_dir=tmp_path / "without", show_progress=False,
+    )  # fmt: skip
+    # The decoder is the rounds' and J the model's; the encoder is the regression, from the
+    # fine-tuned one, onto the round's labels (kept on disk), with its own key.
+    assert _leaves_equal(straight["params"]["decoder"], without["params"]["decoder"])
+    assert _leaves_equal(straight["batch_stats"]["decoder"], without["batch_stats"]["decoder"])
+    assert _leaves_equal(straight["params"]["inertia"], variables["params"]["inertia"])
+    assert _leaves_equal(without["params"]["encoder"], variables["params"]["encoder"])
+    with np.load(tmp_path / "without" / "rigid_0.npz") as stored:
+        labels = stored["rotations"]
+    encoded = pose_init.encode_trajectories(spec, variables, frames)
+    expected, expected_figures = decoder_refit.regress_encoder(
+        refit, spec, without, frames, labels, encoded, key=jax.random.fold_in(key, refit.total_steps)
+    )
+    assert _leaves_equal(straight, expected)
+    regression = figures["encoder_regression"]
+    assert regression["steps"] == 3 and "encoder_regression" not in without_figures
+    assert regression["to_labels_after_rad"] == expected_figures["to_labels_after_rad"]
+    assert regression["to_labels_before_rad"] == expected_figures["to_labels_before_rad"]
+    assert figures["mse"] == without_figures["mse"]  # the decoder's last steps, as without
+
+    # Killed after the decoder's last step: the rerun regresses again from there, to the same result.
+    _killed_after_saving(
+        monkeypatch, refit.total_steps,
+        lambda: decoder_refit.refit_decoder(
+            refit, spec, variables, frames, key=key, cache_dir=tmp_path / "killed", show_progress=False
+        ),
+    )  # fmt: skip
+    lines = []
+    resumed, resumed_figures = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=key, cache_dir=tmp_path / "killed", show_progress=False, log=lines.append
+    )
+    assert f"decoder refit: resumed from step {refit.total_steps} of {refit.total_steps}" in lines
+    assert _leaves_equal(resumed, straight) and resumed_figures["mse"] == figures["mse"]
+
+    # The finished refit without the regression continues with it alone: no round fitted again.
+    lines = []
+    continued, continued_figures = decoder_refit.refit_decoder(
+        refit, spec, variables, frames, key=key, cache_dir=tmp_path / "without", show_progress=False, log=lines.append
+    )
+    assert any("continuing the finished refit" in line and "the encoder's regression" in line for line in lines)
+    assert not any("rigid-body round" in line or "afresh" in line for line in lines)
+    assert _leaves_equal(continued, straight) and continued_figures["mse"] == figures["mse"]
+
+    # Applied to its start it gives the regressed encoder with the decoder; to no other variables.
+    applied, applied_figures = decoder_refit.apply(tmp_path / "straight", variables)
+    assert _leaves_equal(applied, straight) and applied_figures["encoder_regression"] == regression
+    (tmp_path / "straight" / "encoder.msgpack").unlink()
+    assert decoder_refit.apply(tmp_path / "straight", variables) is None
+    config = test_config.get_config()
+    label = report.method_label(spec, config, refit_steps=2, refit_rounds=1, refit_encoder_steps=3)
+    assert label.endswith(
+        "(decoder refit 2 steps and 1 rigid-body round, the encoder regressed onto the last round's paths (3 steps))"
+    )

@@ -196,6 +196,11 @@ def get_config() -> ml_collections.ConfigDict:
     # first), or the pose-first stage's last labels, rigid-body paths with the model's J
     # ("labels": the second's start at a small part of its cost; needs config.pose_init.enabled).
     config.decoder_refit.rigid_start = "middle"
+    # Then the encoder alone regressed onto the last round's labels, the chordal loss of the
+    # pose-first amortisation (so3jax/decoder_refit.py): Adam steps (0: none; needs a round)
+    # and their peak step size (a cosine decay to 1 %).
+    config.decoder_refit.encoder_steps = 0
+    config.decoder_refit.encoder_learning_rate = 3e-4
 
     config.optimizer = ml_collections.ConfigDict()
     config.optimizer.learning_rate_networks = 1e-3
