@@ -90,14 +90,14 @@ def get_config(preset: str = "uniform_prism"):
     # and 4.90 at 3e-4, 1e-3, 2e-3, 4e-3 and 8e-3, floor 5.44, 4.98, 4.72, 4.45 and 4.56; the
     # same time a step; BUILD_NOTES.md, "The refit's step size").
     config.decoder_refit.learning_rate = 4e-3
-    # Then one rigid-body round (config.decoder_refit.rigid_rounds, so3jax/decoder_refit.py):
+    # Then a rigid-body round (config.decoder_refit.rigid_rounds, so3jax/decoder_refit.py):
     # 4000 more steps at the rotations of rigid-body windows fitted to every fourth frame's
     # pixels. Chosen on validation: the 30-step MSE 5.59 -> 5.07 (uniform prism), 6.62 ->
     # 5.92 (uniform cube), 4.60 -> 4.29 (nu cube), 5.69 -> 5.13 (nu prism), the floor lower
     # on all four; the untuned custom box's windows failed until only the five encodings a
     # window's start comes from were turned to agree by the symmetries, and with that 4.94 ->
     # 4.53 (BUILD_NOTES.md, "The decoder's pose bias, and a rigid-body round").
-    config.decoder_refit.rigid_rounds = 1
+    config.decoder_refit.rigid_rounds = 2
     # The round's window is the whole trajectory (100 frames, clipped to the trajectories'
     # length), started from the pose-first stage's last labels: six numbers over a whole
     # trajectory cannot follow the decoder's pose bias as windows of 24 did. Chosen on
@@ -108,6 +108,15 @@ def get_config(preset: str = "uniform_prism"):
     config.decoder_refit.rigid_window = 100
     config.decoder_refit.rigid_start = "labels"
     config.decoder_refit.rigid_stride = 4
+    # A second such round, then the encoder alone regressed onto the last round's paths
+    # (3000 steps at 3e-4, the relabel round's rate; so3jax/decoder_refit.py): the rounds'
+    # paths are nearer the truth than the encodings, and the decoder they train draws each
+    # view at them. Chosen on validation against one round (BUILD_NOTES.md, "The encoder
+    # regressed onto the rounds' paths"): pose residual, floor and 30-step MSE lower or
+    # equal on every body measured (the nu prism's pose 0.105 -> 0.084, floor 3.54 -> 3.23,
+    # 30-step 4.44 -> 3.89; the uniform cube's 4.91 -> 3.58).
+    config.decoder_refit.encoder_steps = 3000
+    config.decoder_refit.encoder_learning_rate = 3e-4
     # The decoder's two hidden layers widened from the paper's 84 and 120 to 256 and 512 (the
     # decoder still sees the rotation alone). Chosen on validation (uniform prism, one command
     # from a clean workdir each: floor 3.74 against 4.42, 30-step MSE 7.64 against 8.43, the

@@ -36,6 +36,7 @@ def get_config():
     config.model.initial_state_frames = 2
     config.decoder_refit.steps = 0
     config.decoder_refit.rigid_rounds = 0
+    config.decoder_refit.encoder_steps = 0  # it regresses onto a round's paths: none here
     config.model.decoder_hidden = networks.PAPER_DECODER_HIDDEN  # pose.py's wider decoder: likewise
     # pose.py's symmetry check: off, as the README figures were measured. Evaluated with it on
     # one quickstart checkpoint (2026-12-19), no validation or test trajectory changed: of a
