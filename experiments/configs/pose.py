@@ -112,9 +112,11 @@ def get_config(preset: str = "uniform_prism"):
     # (3000 steps at 3e-4, the relabel round's rate; so3jax/decoder_refit.py): the rounds'
     # paths are nearer the truth than the encodings, and the decoder they train draws each
     # view at them. Chosen on validation against one round (BUILD_NOTES.md, "The encoder
-    # regressed onto the rounds' paths"): pose residual, floor and 30-step MSE lower or
-    # equal on every body measured (the nu prism's pose 0.105 -> 0.084, floor 3.54 -> 3.23,
-    # 30-step 4.44 -> 3.89; the uniform cube's 4.91 -> 3.58).
+    # regressed onto the rounds' paths"): the second round lowers every 30-step median; the
+    # regression lowers the floor and the pose residual (the nu prism's 3.62 -> 3.23 and
+    # 0.105 -> 0.084 rad) and moves the 30-step mean only through a few windows whose
+    # encodings start the state's fit in another basin, either way (the uniform cube's
+    # 5.04 -> 3.58, the nu cube's 3.29 -> 4.38, the nu prism's 3.89 unchanged).
     config.decoder_refit.encoder_steps = 3000
     config.decoder_refit.encoder_learning_rate = 3e-4
     # The decoder's two hidden layers widened from the paper's 84 and 120 to 256 and 512 (the
