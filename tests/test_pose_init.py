@@ -273,7 +273,11 @@ def test_the_encoder_alone_phase_regresses_the_encoder_and_leaves_the_decoder_as
         expected = -rate * (m / (1 - 0.9**2)) / (np.sqrt(v / (1 - 0.999**2)) + 1e-8)
         clear = (np.abs(a) > 1e-5) & (np.abs(b) > 1e-5)
         step = np.asarray(moved, np.float64) - np.asarray(before, np.float64)
-        np.testing.assert_allclose(step[clear], expected[clear], rtol=2e-3, atol=1e-7)
+        # Where the two gradients nearly cancel, m is a small difference of them, and the float32
+        # rounding of g1 and g2 (computed by other programs than the step's) moves it by up to a
+        # thousandth of the step size (8.9e-4 of it seen on a CPU with AVX-512); a wrong moment,
+        # bias correction or rate moves a step by a sizeable part of it.
+        np.testing.assert_allclose(step[clear], expected[clear], rtol=2e-3, atol=2e-3 * rate)
 
 
 def test_the_encoder_alone_phase_is_recorded_in_the_amortise_settings_only_when_set():

@@ -76,10 +76,15 @@ def test_training_flags_and_layers_give_the_plain_xla_losses_and_gradients(tmp_p
     leaves = jax.tree.leaves(grads)
     # As in test_model's chunking test: biases before a batch norm have a zero gradient in
     # exact arithmetic, so each leaf's tolerance has a floor set by the whole gradient.
+    # Against a float64 run of the plain layers, the flagged float32 gradients are off by up
+    # to 1.5e-4 of a leaf's largest entry (the encoder's, whose gradient comes back through
+    # the decoder, the rollout and the latent terms: its first blocks' biases; measured on a
+    # CPU with AVX-512, where the YNN kernels sum in another order), the plain float32 ones by
+    # up to 3e-5: rounding, not a term left out, which would move a leaf by its own size.
     floor = 1e-6 * max(float(np.abs(leaf).max()) for leaf in leaves)
     for index, whole in enumerate(leaves):
         np.testing.assert_allclose(
-            flagged[str(index)], whole, rtol=1e-3, atol=max(floor, 1e-4 * float(np.abs(whole).max()))
+            flagged[str(index)], whole, rtol=1e-3, atol=max(floor, 3e-4 * float(np.abs(whole).max()))
         )
 
 
