@@ -43,14 +43,14 @@ def test_the_pose_first_default_has_the_rigid_body_round_and_the_quickstart_no_r
     # The quickstart's figures were measured without any refit: a round on its own would
     # still run (decoder_refit.steps = 0 with rigid_rounds > 0 is a round without the refit).
     spec = train.decoder_refit_spec_from_config(pose.get_config("nu_cube"))
-    assert spec.steps == 12000 and spec.rigid_rounds == 2 and spec.rigid_stride == 4 and spec.encoder_steps == 3000
+    assert spec.steps == 12000 and spec.rigid_rounds == 4 and spec.rigid_stride == 4 and spec.encoder_steps == 3000
     assert spec.rigid_window == 100 and spec.rigid_start == "labels"  # one window a trajectory
     assert train.decoder_refit_spec_from_config(quickstart.get_config()) is None
 
 
 def test_the_pose_first_default_fits_the_state_from_a_consensus_start_too():
     config = pose.get_config("nu_cube")
-    assert tuple(config.model.initial_state_consensus_starts) == (0.5,) and config.model.initial_state_fit_steps == 5
+    assert tuple(config.model.initial_state_consensus_starts) == (0.5,) and config.model.initial_state_fit_steps == 10
     assert tuple(quickstart.get_config().model.initial_state_consensus_starts) == ()
 
 

@@ -59,8 +59,12 @@ def get_config(preset: str = "uniform_prism"):
     # At evaluation, that state refined against the nine conditioning frames' pixels through
     # the decoder (so3jax/state_fit.py). Chosen on validation (uniform prism, the decoder
     # refit's variables: 30-step MSE 22.76 -> 9.13, 9.17 and 9.16 at 3, 5 and 8 iterations;
-    # 5 for bodies that converge slower; BUILD_NOTES.md, "The state fitted to the pixels").
-    config.model.initial_state_fit_steps = 5
+    # BUILD_NOTES.md, "The state fitted to the pixels"). With the sharper decoder of the
+    # rounds, 10: a start far off (a flipped encoding, a wrong rate) needs more than five
+    # iterations to come in. Chosen on validation against 5: the uniform cube's 30-step MSE
+    # 5.61 -> 4.96, the uniform prism's 3.60 -> 3.61 (its training split 3.98 -> 3.63);
+    # BUILD_NOTES.md, "Four rounds, and the state's fit given ten iterations".
+    config.model.initial_state_fit_steps = 10
     # Before that, an encoding of the state's five off by a half-turn about a principal axis
     # of J (a symmetry Euler's equations carry along, which no fit leaves) turned back to
     # agree with the majority (so3jax/state_fit.py). Chosen on validation (uniform prism:
@@ -97,7 +101,13 @@ def get_config(preset: str = "uniform_prism"):
     # on all four; the untuned custom box's windows failed until only the five encodings a
     # window's start comes from were turned to agree by the symmetries, and with that 4.94 ->
     # 4.53 (BUILD_NOTES.md, "The decoder's pose bias, and a rigid-body round").
-    config.decoder_refit.rigid_rounds = 2
+    # Four rounds: each refits the paths through the decoder the last one trained and trains
+    # it 4000 more steps on them. Chosen on validation, on copies of the uniform prism's run
+    # continued (30-step MSE 3.61, 3.37, 3.03, 3.04 at 2, 3, 4 and 6 rounds, the state's fit
+    # at 10 iterations) and the uniform cube's (4.96 -> 4.58 at 4 against 2); about 100 s a
+    # round on idle cores of an AVX-512 EPYC (BUILD_NOTES.md, "Four rounds, and the state's
+    # fit given ten iterations").
+    config.decoder_refit.rigid_rounds = 4
     # The round's window is the whole trajectory (100 frames, clipped to the trajectories'
     # length), started from the pose-first stage's last labels: six numbers over a whole
     # trajectory cannot follow the decoder's pose bias as windows of 24 did. Chosen on
