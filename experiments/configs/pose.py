@@ -104,7 +104,7 @@ def get_config(preset: str = "uniform_prism"):
     # Four rounds: each refits the paths through the decoder the last one trained and trains
     # it 4000 more steps on them. Chosen on validation, on copies of the uniform prism's run
     # continued (30-step MSE 3.61, 3.37, 3.03, 3.04 at 2, 3, 4 and 6 rounds, the state's fit
-    # at 10 iterations) and the uniform cube's (4.96 -> 4.58 at 4 against 2); about 100 s a
+    # at 10 iterations) and the uniform cube's (4.96 -> 4.58 at 4 against 2); about 80 s a
     # round on idle cores of an AVX-512 EPYC (BUILD_NOTES.md, "Four rounds, and the state's
     # fit given ten iterations").
     config.decoder_refit.rigid_rounds = 4
