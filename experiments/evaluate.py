@@ -2,7 +2,7 @@
 
     python -m experiments.evaluate --workdir=runs/cpu/uniform_prism/model [--checkpoint=best]
         [--initial_state_fit_steps=N] [--[no]initial_state_symmetry_check] [--initial_state_consensus_angle=RAD]
-        [--initial_state_consensus_starts=RAD,...|none]
+        [--initial_state_consensus_starts=RAD,...|none] [--initial_state_pair_starts=N]
 
 Scores the train and test splits with the paper's 30-step rollout protocol (the frames
 are in so3jax/evaluate.py's docstring), writes ``DIR/eval.json`` and ``DIR/figures/``
@@ -59,6 +59,15 @@ _CONSENSUS_STARTS = flags.DEFINE_list(
 )
 
 
+_PAIR_STARTS = flags.DEFINE_integer(
+    "initial_state_pair_starts",
+    None,
+    "Overrides the run's config.model.initial_state_pair_starts: this many more starts for the state's fit, "
+    "the lines of constant rate through a pair of the window's encodings that draw the conditioning frames "
+    "best unfitted (so3jax/state_fit.py; 0: none).",
+)
+
+
 def _angles(values: list[str] | None) -> tuple[float, ...] | None:
     """The ``--initial_state_consensus_starts`` angles, or None when the flag is not given."""
     if values is None:
@@ -88,6 +97,7 @@ def main(argv):
             initial_state_symmetry_check=_SYMMETRY_CHECK.value,
             initial_state_consensus_angle=_CONSENSUS.value,
             initial_state_consensus_starts=_angles(_CONSENSUS_STARTS.value),
+            initial_state_pair_starts=_PAIR_STARTS.value,
             notify=print,
         )
     except command_line.USER_ERRORS as error:
@@ -100,12 +110,17 @@ def main(argv):
     for split, rows in result["pixel_mse"].items():
         cells = ", ".join(f"{name} {row['mean']:.2f} +- {row['std']:.2f}" for name, row in rows.items())
         print(f"  {split} pixel MSE x1e3 over frames {result['protocol']['scored_frames']}: {cells}")
-    starts = result["method"]["initial_state_consensus_starts"]
-    if starts:
-        chosen = ", ".join(
-            f"{split} {sum(counts[1:])} of {sum(counts)}" for split, counts in result["initial_state_starts"].items()
-        )
-        print(f"  the state's fit kept a start from the window's consensus at {starts} rad on: {chosen}")
+    starts, pairs = method["initial_state_consensus_starts"], method.get("initial_state_pair_starts", 0)
+    for name, first, count in (
+        (f"the window's consensus at {starts} rad", 1, len(starts)),
+        ("a pair of the window's encodings", 1 + len(starts), pairs),
+    ):
+        if count:
+            chosen = ", ".join(
+                f"{split} {sum(counts[first : first + count])} of {sum(counts)}"
+                for split, counts in result["initial_state_starts"].items()
+            )
+            print(f"  the state's fit kept a start from {name} on: {chosen}")
     latent = result["latent"]
     print(f"  latent speed {latent['encoded_rad_per_frame']:.4f} rad/frame (truth {latent['true_rad_per_frame']:.4f})")
     clear = latent.get("speed_clear_of_face_on")

@@ -109,7 +109,8 @@ class TrajectoryRollout(NamedTuple):
         ``F-k .. F+H-1`` (model units; ``k = spec.initial_state_frames``); zeros for
         the baselines.
       chosen_start: which start the rollout's state was fitted from: 0 the window's own,
-        ``i`` the consensus at ``spec.initial_state_consensus_starts[i - 1]``.
+        ``i`` the consensus at ``spec.initial_state_consensus_starts[i - 1]``, then the
+        pairs' lines (``spec.initial_state_pair_starts`` of them, the best unfitted first).
     """
 
     predictions: jax.Array
@@ -158,14 +159,22 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
         fit = functools.partial(
             _fit_to_conditioning_frames, spec, variables, frames[begin:first], inverse_inertia=inverse_inertia
         )
-        if spec.initial_state_consensus_starts:
-            # The window's own start first, then one for each consensus angle; the lowest pixel
-            # cost wins. A consensus that replaced no encoding is the window's own start again,
-            # and stands aside (so rounding between the fits' lanes cannot pick it).
+        if spec.initial_state_consensus_starts or spec.initial_state_pair_starts:
+            # The window's own start first, then one for each consensus angle, then the pairs'
+            # lines that draw the conditioning frames best unfitted; the lowest fitted pixel
+            # cost wins. A consensus that replaced no encoding is the window's own start
+            # again, and stands aside (so rounding between the fits' lanes cannot pick it).
             consensus = [state_fit.replace_by_consensus(window, a) for a in spec.initial_state_consensus_starts]
-            fits = jax.vmap(fit)(state_from(jnp.stack([window, *(c.rotations for c in consensus)])))
-            distinct = jnp.stack([jnp.asarray(True), *(jnp.any(c.outliers) for c in consensus)])
-            costs = jnp.where(distinct & jnp.isfinite(fits.cost), fits.cost, jnp.inf)
+            starts = [window, *(c.rotations for c in consensus)]
+            distinct = [jnp.asarray(True), *(jnp.any(c.outliers) for c in consensus)]
+            if spec.initial_state_pair_starts:
+                lines = state_fit.pair_lines(window)
+                unfitted = jax.vmap(functools.partial(fit, steps=0))(state_from(lines)).cost
+                best = jnp.argsort(jnp.where(jnp.isfinite(unfitted), unfitted, jnp.inf))
+                starts += list(lines[best[: spec.initial_state_pair_starts]])
+                distinct += [jnp.asarray(True)] * spec.initial_state_pair_starts
+            fits = jax.vmap(fit)(state_from(jnp.stack(starts)))
+            costs = jnp.where(jnp.stack(distinct) & jnp.isfinite(fits.cost), fits.cost, jnp.inf)
             chosen = jnp.argmin(costs)  # the first of equal costs: the window's own start on a tie
             start = jax.tree.map(lambda x: x[chosen], fits.state)
         else:
@@ -218,13 +227,15 @@ def forward_mode_renderer(spec: model.ModelSpec, variables) -> state_fit.Rendere
     return lambda rotations: model.decode(plain, variables, rotations, train=False)[0]
 
 
-def _fit_to_conditioning_frames(spec, variables, frames, start, *, inverse_inertia):
+def _fit_to_conditioning_frames(spec, variables, frames, start, *, inverse_inertia, steps=None):
     """``start``, the state at the first of the conditioning ``frames``, fitted to the
-    pixels of all of them (`so3jax.state_fit`) through `forward_mode_renderer`: the `so3jax.state_fit.StateFit`."""
+    pixels of all of them (`so3jax.state_fit`) through `forward_mode_renderer`: the
+    `so3jax.state_fit.StateFit` (``steps``: default ``spec.initial_state_fit_steps``; 0
+    scores ``start`` unfitted)."""
     return state_fit.fit_initial_state(
         forward_mode_renderer(spec, variables),
         frames, start, inverse_inertia, spec.frame_dt,
-        steps=spec.initial_state_fit_steps, solver=spec.solver, substeps=spec.rk4_substeps,
+        steps=spec.initial_state_fit_steps if steps is None else steps, solver=spec.solver, substeps=spec.rk4_substeps,
     )  # fmt: skip
 
 

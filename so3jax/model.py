@@ -111,6 +111,12 @@ class ModelSpec:
         replaced. Every start is fitted to the conditioning pixels and the fit with the
         lowest pixel cost is kept (ties keep the window's own start); needs
         ``initial_state_fit_steps`` (evaluation only, empty: one start, the paper's).
+      initial_state_pair_starts: this many more starts, from the lines of constant rate
+        through a pair of the window's encodings (`so3jax.state_fit.pair_lines`): of all
+        the window's pairs, those whose unfitted rollout draws the conditioning frames
+        best. A window with most of its encodings grossly off has no consensus, but two
+        right ones still draw the frames; needs ``initial_state_fit_steps`` (evaluation
+        only, 0: none, the paper's).
     """
 
     image_size: int = 28
@@ -135,6 +141,7 @@ class ModelSpec:
     initial_state_symmetry_check: bool = False
     initial_state_consensus_angle: float = 0.0
     initial_state_consensus_starts: tuple[float, ...] = ()
+    initial_state_pair_starts: int = 0
 
     def __post_init__(self):
         check_spec_fields(lambda field: getattr(self, field))
@@ -170,6 +177,7 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
     symmetry_check = value("initial_state_symmetry_check")
     consensus = value("initial_state_consensus_angle")
     consensus_starts = value("initial_state_consensus_starts")
+    pair_starts = value("initial_state_pair_starts")
     if dyn not in DYNAMICS_PARAMS:
         raise ValueError(f"{name('dynamics')} must be one of {sorted(DYNAMICS_PARAMS)}, got {dyn!r}")
     if not (isinstance(octaves, int) and octaves >= 0):
@@ -201,6 +209,23 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
             f"{name('initial_state_consensus_starts')}={tuple(consensus_starts)} needs "
             f"{name('initial_state_fit_steps')} > 0: each start's fit to the conditioning pixels chooses among them"
         )
+    if not (isinstance(pair_starts, int) and not isinstance(pair_starts, bool) and pair_starts >= 0):
+        raise ValueError(f"{name('initial_state_pair_starts')} must be a non-negative integer, got {pair_starts!r}")
+    if pair_starts and state_frames < 3:
+        raise ValueError(
+            f"{name('initial_state_pair_starts')}={pair_starts} needs {name('initial_state_frames')} >= 3, got "
+            f"{state_frames}: a two-frame window's one pair is the window itself"
+        )
+    if pair_starts > state_frames * (state_frames - 1) // 2:
+        raise ValueError(
+            f"{name('initial_state_pair_starts')}={pair_starts} exceeds the {state_frames * (state_frames - 1) // 2} "
+            f"pairs of a window of {name('initial_state_frames')}={state_frames} encodings"
+        )
+    if pair_starts and not fit_steps:
+        raise ValueError(
+            f"{name('initial_state_pair_starts')}={pair_starts} needs {name('initial_state_fit_steps')} > 0: each "
+            f"start's fit to the conditioning pixels chooses among them"
+        )
     if not (isinstance(context, int) and context >= 1):
         raise ValueError(f"{name('encoder_context')} must be a positive integer (frames), got {context!r}")
     # Fields that only the mirror decoder, or only the rigid-body state, uses: set away from
@@ -220,6 +245,7 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
         ("initial_state_symmetry_check", symmetry_check),
         ("initial_state_consensus_angle", consensus),
         ("initial_state_consensus_starts", tuple(consensus_starts)),
+        ("initial_state_pair_starts", pair_starts),
     ):
         if shown != SPEC_DEFAULTS[field] and dyn != "lie_poisson":
             raise ValueError(

@@ -668,6 +668,12 @@ def method_label(
     if spec.initial_state_consensus_starts:
         angles = "/".join(f"{a:g}" for a in spec.initial_state_consensus_starts)
         variants.append(f"the fit's starts from the window's consensus at {angles} rad too, the lowest pixel cost kept")
+    if spec.initial_state_pair_starts:
+        count = spec.initial_state_pair_starts
+        variants.append(
+            f"{'a start' if count == 1 else f'{count} starts'} from the window's pair{'s' if count != 1 else ''} "
+            "of encodings drawing the frames best"
+        )
     if refit_steps > 0 or refit_rounds > 0:
         refit = f"decoder refit {refit_steps} steps"
         if refit_rounds:
@@ -695,6 +701,7 @@ def evaluate_workdir(
     initial_state_symmetry_check: bool | None = None,
     initial_state_consensus_angle: float | None = None,
     initial_state_consensus_starts: tuple[float, ...] | None = None,
+    initial_state_pair_starts: int | None = None,
     notify=logging.warning,
 ) -> dict:
     """Evaluates a trained run and writes ``eval.json`` and ``figures/`` into its workdir.
@@ -717,6 +724,8 @@ def evaluate_workdir(
       initial_state_consensus_starts: overrides the run's
         ``config.model.initial_state_consensus_starts`` (`so3jax.evaluate.rollout_trajectory`;
         evaluation only, as the fit).
+      initial_state_pair_starts: overrides the run's ``config.model.initial_state_pair_starts``
+        (`so3jax.state_fit.pair_lines`; evaluation only, as the fit).
       notify: receives the lines about skipped checkpoints and a torn metrics line.
 
     Returns:
@@ -736,9 +745,11 @@ def evaluate_workdir(
         config.model.initial_state_consensus_angle = initial_state_consensus_angle
     if initial_state_consensus_starts is not None:
         config.model.initial_state_consensus_starts = tuple(initial_state_consensus_starts)
+    if initial_state_pair_starts is not None:
+        config.model.initial_state_pair_starts = initial_state_pair_starts
     overrides = (
         initial_state_fit_steps, initial_state_symmetry_check, initial_state_consensus_angle,
-        initial_state_consensus_starts,
+        initial_state_consensus_starts, initial_state_pair_starts,
     )  # fmt: skip
     if any(override is not None for override in overrides):
         train.validate_config(config)
@@ -796,6 +807,7 @@ def evaluate_workdir(
             "initial_state_symmetry_check": spec.initial_state_symmetry_check,
             "initial_state_consensus_angle": spec.initial_state_consensus_angle,
             "initial_state_consensus_starts": list(spec.initial_state_consensus_starts),
+            "initial_state_pair_starts": spec.initial_state_pair_starts,
             "dynamics_parameter_count": baselines.parameter_count(dynamics_params),
             "loss_weights": {name: float(value) for name, value in config.loss_weights.items()},
         },
@@ -835,9 +847,13 @@ def evaluate_workdir(
         },
         "pixel_mse": rows,
         # How many trajectories of each split took each start of the state's fit (the
-        # window's own first, then the consensus at each of initial_state_consensus_starts).
+        # window's own first, then the consensus at each of initial_state_consensus_starts,
+        # then the pairs' lines, the best unfitted first).
         "initial_state_starts": {
-            split: np.bincount(result.chosen_starts, minlength=1 + len(spec.initial_state_consensus_starts)).tolist()
+            split: np.bincount(
+                result.chosen_starts,
+                minlength=1 + len(spec.initial_state_consensus_starts) + spec.initial_state_pair_starts,
+            ).tolist()
             for split, result in results.items()
         },
         "latent": latent,

@@ -145,6 +145,34 @@ class Consensus(NamedTuple):
     outliers: Bool[Array, " n"]
 
 
+def window_pairs(count: int) -> np.ndarray:
+    """``(p, 2)`` every pair ``(a, b)``, ``a < b``, of a window of ``count`` frames, in row order (static)."""
+    return np.array([(a, b) for a in range(count) for b in range(a + 1, count)]).reshape(-1, 2)
+
+
+def pair_lines(rotations: Float[Array, "n 3 3"]) -> Float[Array, "p n 3 3"]:
+    """For every pair ``(a, b)`` of a window (`window_pairs`), the window drawn as the path of
+    constant body rate through its two rotations, ``R_a exp((j - a) log(R_a^T R_b) / (b - a))``.
+
+    Each line passes through its pair exactly and extrapolates the others; the line of a
+    pair that are both right is the path to first order over a few frames, whatever the
+    rest of the window says (`replace_by_consensus` counts each line's inliers;
+    `so3jax.evaluate` scores them by the pixels).
+
+    Args:
+      rotations: ``(n, 3, 3)`` encodings of consecutive frames, ``n >= 2``.
+
+    Returns:
+      ``(n (n - 1) / 2, n, 3, 3)`` the lines, pair by pair.
+    """
+    pairs = window_pairs(rotations.shape[0])
+    frames = jnp.arange(rotations.shape[0], dtype=rotations.dtype)
+    firsts, seconds = rotations[pairs[:, 0]], rotations[pairs[:, 1]]
+    rates = so3.log(jnp.swapaxes(firsts, -1, -2) @ seconds) / (pairs[:, 1] - pairs[:, 0])[:, None]  # (p, 3)
+    steps = (frames[None, :] - pairs[:, :1])[..., None] * rates[:, None, :]  # (p, n, 3)
+    return firsts[:, None] @ so3.exp(steps)
+
+
 def replace_by_consensus(rotations: Float[Array, "n 3 3"], threshold: float) -> Consensus:
     """A window's gross misses replaced by the constant-rate line through the rotations that agree.
 
@@ -167,12 +195,10 @@ def replace_by_consensus(rotations: Float[Array, "n 3 3"], threshold: float) -> 
       The `Consensus`.
     """
     count = rotations.shape[0]
-    pairs = np.array([(a, b) for a in range(count) for b in range(a + 1, count)])  # (p, 2), static
+    pairs = window_pairs(count)
     frames = jnp.arange(count, dtype=rotations.dtype)
-    firsts, seconds = rotations[pairs[:, 0]], rotations[pairs[:, 1]]
-    rates = so3.log(jnp.swapaxes(firsts, -1, -2) @ seconds) / (pairs[:, 1] - pairs[:, 0])[:, None]  # (p, 3)
-    steps = (frames[None, :] - pairs[:, :1])[..., None] * rates[:, None, :]  # (p, n, 3)
-    proposed = firsts[:, None] @ so3.exp(steps)  # (p, n, 3, 3)
+    firsts = rotations[pairs[:, 0]]
+    proposed = pair_lines(rotations)  # (p, n, 3, 3)
     angles = so3.rotation_angle(jnp.swapaxes(proposed, -1, -2) @ rotations[None])  # (p, n)
     agree = angles < threshold
     counts = jnp.sum(agree, axis=1)

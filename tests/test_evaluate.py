@@ -259,6 +259,13 @@ def test_a_bad_fit_override_is_named_before_the_evaluation_starts(evaluated_work
         report.evaluate_workdir(workdir, initial_state_fit_steps=-3)
     with pytest.raises(ValueError, match=r"config\.model\.initial_state_consensus_starts must be angles in \(0, pi\)"):
         report.evaluate_workdir(workdir, initial_state_consensus_starts=(0.3, 4.0))
+    # The run's two-frame window has one pair, the window itself: the command line names it.
+    refused = subprocess.run(
+        [sys.executable, "-m", "experiments.evaluate", f"--workdir={workdir}", "--initial_state_pair_starts=1"],
+        cwd=REPO, capture_output=True, text=True,
+    )  # fmt: skip
+    assert refused.returncode != 0
+    assert "config.model.initial_state_pair_starts=1 needs config.model.initial_state_frames >= 3" in refused.stderr
     assert (workdir / "eval.json").read_bytes() == before
 
 

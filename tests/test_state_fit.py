@@ -107,12 +107,14 @@ def test_bad_arguments_are_named():
         model.ModelSpec(unpool_with_ground_truth_indices=True, initial_state_fit_steps=3)
 
 
-def _evaluation_rollout(monkeypatch, encodings, fit_steps, symmetry_check=False, consensus_angle=0.0, starts=()):
+def _evaluation_rollout(
+    monkeypatch, encodings, fit_steps, symmetry_check=False, consensus_angle=0.0, starts=(), pair_starts=0
+):
     """`evaluate.rollout_trajectory` of frames, jitted, the encoder answering ``encodings``, the blob decoder."""
     spec = model.ModelSpec(
         frame_dt=1.0, initial_state_frames=5, initial_state_fit_steps=fit_steps, rk4_substeps=4,
         initial_state_symmetry_check=symmetry_check, initial_state_consensus_angle=consensus_angle,
-        initial_state_consensus_starts=starts,
+        initial_state_consensus_starts=starts, initial_state_pair_starts=pair_starts,
     )  # fmt: skip
     variables = model.init_variables(spec, key=jax.random.key(0))  # J = I at initialisation
     monkeypatch.setattr(model, "encode_sequence_for_decoding", lambda *args: (jnp.asarray(encodings), None, None))
@@ -305,6 +307,68 @@ def test_the_fit_keeps_whichever_start_fits_the_conditioning_pixels_best(monkeyp
     tied = _evaluation_rollout(monkeypatch, clean, fit_steps=2, starts=(0.3, 0.5))(frames)
     assert int(tied.chosen_start) == 0
     assert _worst_error(tied.predicted_rotations, path[9:]) < 1e-3
+
+
+def test_each_pair_s_line_passes_through_its_pair_and_is_the_path_where_both_are_right(x64):
+    # On a constant-rate path the line through any two of its rotations is the path itself
+    # (a closed form); with frames 0 and 1 grossly off, each line still passes through its
+    # own pair, and exactly the lines of two right rotations are the path.
+    truth = _constant_rate_path(5)
+    np.testing.assert_allclose(state_fit.pair_lines(jnp.asarray(truth)), np.broadcast_to(truth, (10, 5, 3, 3)), atol=1e-12)
+    encodings = truth.copy()
+    encodings[0] = encodings[0] @ ScipyRotation.from_rotvec([2.3, 0.3, 0.0]).as_matrix()
+    encodings[1] = encodings[1] @ ScipyRotation.from_rotvec([0.0, -1.2, 2.0]).as_matrix()
+    lines = np.asarray(state_fit.pair_lines(jnp.asarray(encodings)))
+    pairs = state_fit.window_pairs(5)
+    assert pairs.tolist() == [[a, b] for a in range(5) for b in range(a + 1, 5)]
+    for line, (a, b) in zip(lines, pairs, strict=True):
+        np.testing.assert_allclose(line[[a, b]], encodings[[a, b]], atol=1e-12)
+        worst = max(rotation_error(so3.rotation_to_quaternion(r), t) for r, t in zip(line, truth, strict=True))
+        assert (worst < 1e-9) == (a >= 2), (a, b, worst)
+
+
+def _path_with_three_misses():
+    """A constant-rate path of 13 frames, its encodings 0.01 rad off but frames 4, 5 and 6 (the
+    first three of the state's five), turned 1.3-2.8 rad about axes of no symmetry of J; and its
+    rendered frames. The uniform cube's worst validation window was of this kind."""
+    path = _constant_rate_path(13, seed=2)
+    encodings = path @ ScipyRotation.from_rotvec(0.01 * np.random.default_rng(5).normal(size=(13, 3))).as_matrix()
+    for frame, turn in ((4, [1.3, 0.4, 0.0]), (5, [0.0, 2.8, 0.5]), (6, [0.6, -0.5, 1.0])):
+        encodings[frame] = encodings[frame] @ ScipyRotation.from_rotvec(turn).as_matrix()
+    return path, encodings, render(jnp.asarray(path))
+
+
+def test_a_pair_start_recovers_a_window_with_most_of_its_encodings_off(monkeypatch, x64):
+    # Three of the five are off: no line has more than two of them as inliers, so the
+    # consensus has nothing to agree on, and two iterations from either start leave the
+    # rollout 1.5 rad off (the blob renderer's basin is wide: six would bring it in). The
+    # line through the two right encodings draws the conditioning frames best unfitted, and
+    # its fit is kept (start 2: after the window's own and the consensus).
+    path, encodings, frames = _path_with_three_misses()
+    without = _evaluation_rollout(monkeypatch, encodings, fit_steps=2, starts=(0.3,))(frames)
+    assert _worst_error(without.predicted_rotations, path[9:]) > 1.0
+    paired = _evaluation_rollout(monkeypatch, encodings, fit_steps=2, starts=(0.3,), pair_starts=1)(frames)
+    assert int(paired.chosen_start) == 2
+    assert _worst_error(paired.predicted_rotations, path[9:]) < 1e-3
+    # A window that agrees with itself keeps its own start's fit unless a pair's fits better,
+    # and either way continues the true path.
+    clean = path @ ScipyRotation.from_rotvec(0.03 * np.random.default_rng(6).normal(size=(13, 3))).as_matrix()
+    agreeing = _evaluation_rollout(monkeypatch, clean, fit_steps=2, starts=(0.3,), pair_starts=2)(frames)
+    assert _worst_error(agreeing.predicted_rotations, path[9:]) < 1e-3
+
+
+def test_the_pair_starts_rules_are_named():
+    for bad in (-1, 1.0, True, "1"):
+        with pytest.raises(ValueError, match="initial_state_pair_starts must be a non-negative integer"):
+            model.ModelSpec(initial_state_fit_steps=5, initial_state_frames=5, initial_state_pair_starts=bad)
+    with pytest.raises(ValueError, match="initial_state_pair_starts=1 needs initial_state_fit_steps > 0"):
+        model.ModelSpec(initial_state_frames=5, initial_state_pair_starts=1)
+    with pytest.raises(ValueError, match="initial_state_pair_starts=1 needs initial_state_frames >= 3, got 2"):
+        model.ModelSpec(initial_state_fit_steps=5, initial_state_pair_starts=1)
+    with pytest.raises(ValueError, match="initial_state_pair_starts=4 exceeds the 3 pairs of a window of"):
+        model.ModelSpec(initial_state_fit_steps=5, initial_state_frames=3, initial_state_pair_starts=4)
+    with pytest.raises(ValueError, match="initial_state_fit_steps=5 needs dynamics='lie_poisson'"):
+        model.ModelSpec(dynamics="lstm", initial_state_fit_steps=5, initial_state_frames=5, initial_state_pair_starts=1)
 
 
 def test_the_consensus_starts_rules_are_named():

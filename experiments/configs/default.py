@@ -109,6 +109,10 @@ def get_config() -> ml_collections.ConfigDict:
     # lowest pixel cost on the conditioning frames is kept (so3jax/evaluate.py; evaluation
     # only, needs initial_state_fit_steps; empty: one start).
     config.model.initial_state_consensus_starts = ()
+    # This many more starts: of the lines of constant rate through each pair of the
+    # window's encodings, those whose unfitted rollouts draw the conditioning frames best
+    # (so3jax/state_fit.py; evaluation only, needs initial_state_fit_steps; 0: none).
+    config.model.initial_state_pair_starts = 0
     # "lie_poisson" (the model) or the paper's baselines "lstm" and "neural_ode"
     # (so3jax/baselines.py; configs lstm.py and neural_ode.py).
     config.model.dynamics = "lie_poisson"

@@ -83,6 +83,14 @@ def get_config(preset: str = "uniform_prism"):
     # it), then on the nu prism's training split against 0.3 (4.88 -> 4.69 against 4.70:
     # none worse against one); BUILD_NOTES.md, "Consensus starts chosen by the pixels").
     config.model.initial_state_consensus_starts = (0.5,)
+    # And a third: the line of constant rate through the pair of the window's encodings
+    # whose unfitted rollout draws the conditioning frames best (so3jax/state_fit.py). A
+    # window with three of its five encodings grossly off has no consensus; two right ones
+    # still draw the frames. Chosen on validation at four rounds (uniform cube 30-step MSE
+    # 4.58 -> 3.09, its worst trajectory 151.6 -> 3.2, no other moved by 0.05; uniform
+    # prism 3.03 and nu prism 3.30 unchanged; two such starts the same as one on all three);
+    # BUILD_NOTES.md, "A start from a pair of the window's encodings".
+    config.model.initial_state_pair_starts = 1
     # After the fine-tuning, the decoder alone on the encoder's own rotations
     # (so3jax/decoder_refit.py; 515 s with the cores shared). Chosen on validation (nu prism, with the
     # state fitted to the pixels: floor 5.43, 5.21 and 4.93 at 3000, 6000 and 12000 steps,

@@ -45,6 +45,8 @@ def get_config():
     # pose.py's consensus start: two encodings always agree with their own line, so with the
     # quickstart's two-frame state it could never differ from the window's own start.
     config.model.initial_state_consensus_starts = ()
+    # pose.py's pair start, likewise: a two-frame window's one pair is its own start.
+    config.model.initial_state_pair_starts = 0
     # The rollout's state fitted to the two conditioning frames' pixels at evaluation, as in
     # pose.py (so3jax/state_fit.py). Chosen on validation: evaluated on one quickstart
     # checkpoint, the 30-step MSE 44.38 -> 23.02 (README.md, "Two commands").
