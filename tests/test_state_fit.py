@@ -314,7 +314,9 @@ def test_each_pair_s_line_passes_through_its_pair_and_is_the_path_where_both_are
     # (a closed form); with frames 0 and 1 grossly off, each line still passes through its
     # own pair, and exactly the lines of two right rotations are the path.
     truth = _constant_rate_path(5)
-    np.testing.assert_allclose(state_fit.pair_lines(jnp.asarray(truth)), np.broadcast_to(truth, (10, 5, 3, 3)), atol=1e-12)
+    np.testing.assert_allclose(
+        state_fit.pair_lines(jnp.asarray(truth)), np.broadcast_to(truth, (10, 5, 3, 3)), atol=1e-12
+    )
     encodings = truth.copy()
     encodings[0] = encodings[0] @ ScipyRotation.from_rotvec([2.3, 0.3, 0.0]).as_matrix()
     encodings[1] = encodings[1] @ ScipyRotation.from_rotvec([0.0, -1.2, 2.0]).as_matrix()
