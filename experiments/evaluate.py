@@ -3,6 +3,7 @@
     python -m experiments.evaluate --workdir=runs/cpu/uniform_prism/model [--checkpoint=best]
         [--initial_state_fit_steps=N] [--[no]initial_state_symmetry_check] [--initial_state_consensus_angle=RAD]
         [--initial_state_consensus_starts=RAD,...|none] [--initial_state_pair_starts=N]
+        [--initial_state_fit_rolls=1|2|4]
 
 Scores the train and test splits with the paper's 30-step rollout protocol (the frames
 are in so3jax/evaluate.py's docstring), writes ``DIR/eval.json`` and ``DIR/figures/``
@@ -68,6 +69,15 @@ _PAIR_STARTS = flags.DEFINE_integer(
 )
 
 
+_FIT_ROLLS = flags.DEFINE_integer(
+    "initial_state_fit_rolls",
+    None,
+    "Overrides the run's config.model.initial_state_fit_rolls: 2 or 4 refits the state the fit kept to the "
+    "conditioning frames and their quarter-turn rolls, each against the decoder at the rolled pose "
+    "(so3jax/state_fit.py; 1: the frames alone).",
+)
+
+
 def _angles(values: list[str] | None) -> tuple[float, ...] | None:
     """The ``--initial_state_consensus_starts`` angles, or None when the flag is not given."""
     if values is None:
@@ -98,6 +108,7 @@ def main(argv):
             initial_state_consensus_angle=_CONSENSUS.value,
             initial_state_consensus_starts=_angles(_CONSENSUS_STARTS.value),
             initial_state_pair_starts=_PAIR_STARTS.value,
+            initial_state_fit_rolls=_FIT_ROLLS.value,
             notify=print,
         )
     except command_line.USER_ERRORS as error:

@@ -181,6 +181,9 @@ def rollout_trajectory(spec: model.ModelSpec, variables, frames: jax.Array, prot
             start = state_from(window)
             if spec.initial_state_fit_steps:
                 start = fit(start).state
+        if spec.initial_state_fit_rolls > 1:
+            # The kept start fitted again with the frames' quarter-turn rolls (so3jax/state_fit.py).
+            start = fit(start, rolls=spec.initial_state_fit_rolls).state
         states = dynamics.rollout(
             start.q,
             start.pi,
@@ -227,15 +230,16 @@ def forward_mode_renderer(spec: model.ModelSpec, variables) -> state_fit.Rendere
     return lambda rotations: model.decode(plain, variables, rotations, train=False)[0]
 
 
-def _fit_to_conditioning_frames(spec, variables, frames, start, *, inverse_inertia, steps=None):
+def _fit_to_conditioning_frames(spec, variables, frames, start, *, inverse_inertia, steps=None, rolls=1):
     """``start``, the state at the first of the conditioning ``frames``, fitted to the
     pixels of all of them (`so3jax.state_fit`) through `forward_mode_renderer`: the
     `so3jax.state_fit.StateFit` (``steps``: default ``spec.initial_state_fit_steps``; 0
-    scores ``start`` unfitted)."""
+    scores ``start`` unfitted; ``rolls``: with the frames' quarter-turn rolls)."""
     return state_fit.fit_initial_state(
         forward_mode_renderer(spec, variables),
         frames, start, inverse_inertia, spec.frame_dt,
         steps=spec.initial_state_fit_steps if steps is None else steps, solver=spec.solver, substeps=spec.rk4_substeps,
+        rolls=rolls,
     )  # fmt: skip
 
 

@@ -117,6 +117,12 @@ class ModelSpec:
         best. A window with most of its encodings grossly off has no consensus, but two
         right ones still draw the frames; needs ``initial_state_fit_steps`` (evaluation
         only, 0: none, the paper's).
+      initial_state_fit_rolls: 1, 2 or 4. Above 1, the start the fit kept is fitted again,
+        ``initial_state_fit_steps`` more iterations, to the conditioning frames and their
+        rolls by ``k < rolls`` quarter turns, each against the decoder at ``R_z(k pi/2) R``
+        (the camera's exact roll symmetry, `so3jax.state_fit`): the decoder's
+        pose-dependent errors average instead of steering the state (evaluation only, 1:
+        the frames alone, the paper's).
     """
 
     image_size: int = 28
@@ -142,6 +148,7 @@ class ModelSpec:
     initial_state_consensus_angle: float = 0.0
     initial_state_consensus_starts: tuple[float, ...] = ()
     initial_state_pair_starts: int = 0
+    initial_state_fit_rolls: int = 1
 
     def __post_init__(self):
         check_spec_fields(lambda field: getattr(self, field))
@@ -178,6 +185,7 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
     consensus = value("initial_state_consensus_angle")
     consensus_starts = value("initial_state_consensus_starts")
     pair_starts = value("initial_state_pair_starts")
+    fit_rolls = value("initial_state_fit_rolls")
     if dyn not in DYNAMICS_PARAMS:
         raise ValueError(f"{name('dynamics')} must be one of {sorted(DYNAMICS_PARAMS)}, got {dyn!r}")
     if not (isinstance(octaves, int) and octaves >= 0):
@@ -226,6 +234,13 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
             f"{name('initial_state_pair_starts')}={pair_starts} needs {name('initial_state_fit_steps')} > 0: each "
             f"start's fit to the conditioning pixels chooses among them"
         )
+    if not (isinstance(fit_rolls, int) and not isinstance(fit_rolls, bool) and fit_rolls in (1, 2, 4)):
+        raise ValueError(f"{name('initial_state_fit_rolls')} must be 1, 2 or 4 (quarter turns), got {fit_rolls!r}")
+    if fit_rolls > 1 and not fit_steps:
+        raise ValueError(
+            f"{name('initial_state_fit_rolls')}={fit_rolls} needs {name('initial_state_fit_steps')} > 0: the rolls "
+            f"are more pixels for the fit"
+        )
     if not (isinstance(context, int) and context >= 1):
         raise ValueError(f"{name('encoder_context')} must be a positive integer (frames), got {context!r}")
     # Fields that only the mirror decoder, or only the rigid-body state, uses: set away from
@@ -246,6 +261,7 @@ def check_spec_fields(value: Callable[[str], Any], name: Callable[[str], str] = 
         ("initial_state_consensus_angle", consensus),
         ("initial_state_consensus_starts", tuple(consensus_starts)),
         ("initial_state_pair_starts", pair_starts),
+        ("initial_state_fit_rolls", fit_rolls),
     ):
         if shown != SPEC_DEFAULTS[field] and dyn != "lie_poisson":
             raise ValueError(

@@ -674,6 +674,8 @@ def method_label(
             f"{'a start' if count == 1 else f'{count} starts'} from the window's pair{'s' if count != 1 else ''} "
             "of encodings drawing the frames best"
         )
+    if spec.initial_state_fit_rolls > 1:
+        variants.append(f"the kept start refitted with the frames' {spec.initial_state_fit_rolls} quarter-turn rolls")
     if refit_steps > 0 or refit_rounds > 0:
         refit = f"decoder refit {refit_steps} steps"
         if refit_rounds:
@@ -702,6 +704,7 @@ def evaluate_workdir(
     initial_state_consensus_angle: float | None = None,
     initial_state_consensus_starts: tuple[float, ...] | None = None,
     initial_state_pair_starts: int | None = None,
+    initial_state_fit_rolls: int | None = None,
     notify=logging.warning,
 ) -> dict:
     """Evaluates a trained run and writes ``eval.json`` and ``figures/`` into its workdir.
@@ -726,6 +729,8 @@ def evaluate_workdir(
         evaluation only, as the fit).
       initial_state_pair_starts: overrides the run's ``config.model.initial_state_pair_starts``
         (`so3jax.state_fit.pair_lines`; evaluation only, as the fit).
+      initial_state_fit_rolls: overrides the run's ``config.model.initial_state_fit_rolls``
+        (`so3jax.state_fit`, the frames' quarter-turn rolls; evaluation only, as the fit).
       notify: receives the lines about skipped checkpoints and a torn metrics line.
 
     Returns:
@@ -747,9 +752,11 @@ def evaluate_workdir(
         config.model.initial_state_consensus_starts = tuple(initial_state_consensus_starts)
     if initial_state_pair_starts is not None:
         config.model.initial_state_pair_starts = initial_state_pair_starts
+    if initial_state_fit_rolls is not None:
+        config.model.initial_state_fit_rolls = initial_state_fit_rolls
     overrides = (
         initial_state_fit_steps, initial_state_symmetry_check, initial_state_consensus_angle,
-        initial_state_consensus_starts, initial_state_pair_starts,
+        initial_state_consensus_starts, initial_state_pair_starts, initial_state_fit_rolls,
     )  # fmt: skip
     if any(override is not None for override in overrides):
         train.validate_config(config)
@@ -808,6 +815,7 @@ def evaluate_workdir(
             "initial_state_consensus_angle": spec.initial_state_consensus_angle,
             "initial_state_consensus_starts": list(spec.initial_state_consensus_starts),
             "initial_state_pair_starts": spec.initial_state_pair_starts,
+            "initial_state_fit_rolls": spec.initial_state_fit_rolls,
             "dynamics_parameter_count": baselines.parameter_count(dynamics_params),
             "loss_weights": {name: float(value) for name, value in config.loss_weights.items()},
         },

@@ -35,6 +35,18 @@ and Euler's equations carry them along: if ``(R_t, Pi_t)`` is a solution, so is
 encodings can: before the state is taken from them, `agree_by_symmetries` turns the odd
 one back to agree with the majority of its neighbours (as phase unwrapping does for an
 angle known up to a period).
+
+The decoder's own errors are the fit's limit: started at the aligned true state, the fit
+moves to where the decoder draws the conditioning frames best, and the rollout drifts
+from there (on the uniform prism's validation split, 0.029 rad off at step 1 and 0.099 at
+30; the true state's rollout 0.002 and 0.020). Those errors depend on the pose. The
+camera's roll is an exact symmetry of the frames: a frame of ``R`` turned a quarter turn
+counter-clockwise in its plane is, pixel for pixel, the frame of ``R_z(pi/2) R``
+(`so3jax.augment`; the lighting is along the view axis). So the fit may compare the
+decoder's drawings at ``R_z(k pi/2) R_j`` with the frames rolled ``k`` quarter turns,
+``k < rolls``: the same six unknowns, ``rolls`` times the evidence, drawn at poses the
+decoder errs at differently, so its errors average rather than steer the state (as
+test-time augmentation by a known symmetry does).
 """
 
 from collections.abc import Callable
@@ -45,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from so3jax import dynamics, so3
+from so3jax import augment, dynamics, so3
 
 Renderer = Callable[[Float[Array, "n 3 3"]], Float[Array, "n h w c"]]
 
@@ -242,6 +254,7 @@ def fit_initial_state(
     steps: int,
     solver: dynamics.SolverName = "rk4",
     substeps: int = 1,
+    rolls: int = 1,
 ) -> StateFit:
     """Refines ``start`` so that its rollout, rendered, matches ``frames`` (module docstring).
 
@@ -255,17 +268,30 @@ def fit_initial_state(
       steps: Levenberg-Marquardt iterations (a static int; 0 returns ``start``).
       solver: `so3jax.dynamics.rollout` solver.
       substeps: RK4 steps a frame.
+      rolls: 1, 2 or 4: the cost sums over the frames rolled by ``k`` quarter turns,
+        ``k < rolls``, each against the renders of ``R_z(k pi/2) R_j`` (module docstring;
+        1: the frames alone). The frames must be square.
 
     Returns:
       The `StateFit`.
     """
     if int(steps) != steps or steps < 0:
         raise ValueError(f"steps must be a non-negative int, got {steps!r}")
+    if rolls not in (1, 2, 4):
+        raise ValueError(f"rolls must be 1, 2 or 4 (quarter turns of the frames), got {rolls!r}")
+    if rolls > 1 and frames.shape[1] != frames.shape[2]:
+        raise ValueError(
+            f"rolls={rolls} needs square frames (a quarter turn maps the frame onto itself), got {frames.shape[1:3]}"
+        )
     count = frames.shape[0]
     if count < 2:
         raise ValueError(f"the fit needs at least 2 frames (a rotation and a rate), got {count}")
     inertia_tensor = jnp.linalg.inv(inverse_inertia)
     rotation = so3.quaternion_to_rotation(start.q)
+    # k quarter turns of the frames (np.rot90 on the image axes, counter-clockwise with row 0
+    # at the top) against the renders of R_z(k pi/2) R: (rolls, n, h, w, c), (rolls, 3, 3).
+    targets = jnp.stack([jnp.rot90(frames, k, axes=(1, 2)) for k in range(rolls)])
+    turns = jnp.round(augment.rotation_about_z(jnp.arange(rolls, dtype=frames.dtype) * (jnp.pi / 2)))  # exact
     rate = inverse_inertia @ start.pi
 
     def state(theta):
@@ -279,7 +305,8 @@ def fit_initial_state(
             moved.q, moved.pi, inverse_inertia, frame_dt, count - 1,
             solver=solver, substeps=substeps, forward_mode=True,
         )  # fmt: skip
-        return (render(so3.quaternion_to_rotation(path.q)) - frames).ravel()
+        rotations = (turns[:, None] @ so3.quaternion_to_rotation(path.q)[None]).reshape(-1, 3, 3)
+        return (render(rotations) - targets.reshape(-1, *frames.shape[1:])).ravel()
 
     def cost(theta):
         return jnp.sum(residual(theta) ** 2)

@@ -242,6 +242,7 @@ def model_spec_from_config(config: ml_collections.ConfigDict, dataset: data.Rigi
         initial_state_consensus_angle=float(config.model.get("initial_state_consensus_angle", 0.0)),
         initial_state_consensus_starts=tuple(float(a) for a in config.model.get("initial_state_consensus_starts", ())),
         initial_state_pair_starts=int(config.model.get("initial_state_pair_starts", 0)),
+        initial_state_fit_rolls=int(config.model.get("initial_state_fit_rolls", 1)),
     )
 
 

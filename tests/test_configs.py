@@ -53,6 +53,7 @@ def test_the_pose_first_default_fits_the_state_from_a_consensus_start_too():
     assert tuple(config.model.initial_state_consensus_starts) == (0.5,) and config.model.initial_state_fit_steps == 10
     assert tuple(quickstart.get_config().model.initial_state_consensus_starts) == ()
     assert config.model.initial_state_pair_starts == 1 and quickstart.get_config().model.initial_state_pair_starts == 0
+    assert config.model.initial_state_fit_rolls == 4 and quickstart.get_config().model.initial_state_fit_rolls == 1
 
 
 def test_a_bad_base_or_dataset_is_named():

@@ -176,6 +176,7 @@ def evaluated_workdir(tmp_path_factory):
         [
             sys.executable, "-m", "experiments.evaluate", f"--workdir={workdir}", "--initial_state_fit_steps=1",
             "--initial_state_symmetry_check", "--initial_state_consensus_starts=0.3,0.5",
+            "--initial_state_fit_rolls=4",
         ],
         cwd=REPO, check=True, capture_output=True, text=True,
     )  # fmt: skip
@@ -235,7 +236,8 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     assert result["latent_val"]["inertia"]["learned_normalised_moments"] == inertia["learned_normalised_moments"]
     assert (
         "Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step), encodings turned by J's symmetries "
-        "to agree, the fit's starts from the window's consensus at 0.3/0.5 rad too, the lowest pixel cost kept) "
+        "to agree, the fit's starts from the window's consensus at 0.3/0.5 rad too, the lowest pixel cost kept, "
+        "the kept start refitted with the frames' 4 quarter-turn rolls) "
         "at step 8 (latest); 6 dynamics parameters, 2 conditioning frames" in stdout
     )
     # Two encodings always agree with their own line: every consensus start is the window's
@@ -249,6 +251,7 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
         result["method"]["initial_state_fit_steps"] == 1 and result["config"]["model"]["initial_state_fit_steps"] == 1
     )
     assert result["method"]["initial_state_symmetry_check"] is True
+    assert result["method"]["initial_state_fit_rolls"] == 4 and result["config"]["model"]["initial_state_fit_rolls"] == 4
     assert result["config"]["model"]["initial_state_symmetry_check"] is True
 
 
@@ -304,7 +307,8 @@ def test_the_table_prints_the_run_with_reference_rows(evaluated_workdir):
     test_row = result["pixel_mse"]["test"]["prediction"]
     assert (
         "| Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step), encodings turned by J's symmetries "
-        "to agree, the fit's starts from the window's consensus at 0.3/0.5 rad too, the lowest pixel cost kept) | "
+        "to agree, the fit's starts from the window's consensus at 0.3/0.5 rad too, the lowest pixel cost kept, "
+        "the kept start refitted with the frames' 4 quarter-turn rolls) | "
         in table
     )
     assert f"{test_row['mean']:.2f} ± {test_row['std']:.2f}" in table

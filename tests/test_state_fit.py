@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
-from so3jax import decoder_refit, dynamics, evaluate, model, so3, state_fit
+from so3jax import augment, decoder_refit, dynamics, evaluate, model, so3, state_fit
 from tests.test_dynamics import reference_solution
 
 POINTS = np.array([[0.6, 0.0, 0.0], [0.0, 0.4, 0.0], [0.0, 0.0, 0.25], [-0.3, -0.2, 0.1]])
@@ -92,6 +92,54 @@ def test_the_cost_never_rises_and_zero_steps_return_the_start(x64):
     assert unchanged.history.shape == (0,)
 
 
+def render_as_the_camera(rotations, size: int = 16):
+    """`render` with row 0 at the top (image up = world +y), the datasets' convention."""
+    return render(rotations, size)[:, ::-1]
+
+
+def _quarter_turn(k):
+    return np.round(np.asarray(augment.rotation_about_z(jnp.asarray(k * np.pi / 2))))
+
+
+def test_a_quarter_turn_of_the_frames_is_the_render_of_the_rolled_pose(x64):
+    # The symmetry the rolls rest on, for this renderer: np.rot90 of the frame of R is the
+    # frame of R_z(pi/2) R (and augment.roll_image by pi/2, away from the corners).
+    rotations = jnp.asarray(ScipyRotation.random(3, random_state=2).as_matrix())
+    frames = render_as_the_camera(rotations)
+    for k in range(4):
+        np.testing.assert_allclose(
+            render_as_the_camera(jnp.asarray(_quarter_turn(k)) @ rotations),
+            np.rot90(frames, k, axes=(1, 2)),
+            atol=1e-12,
+        )
+    rolled = jax.vmap(augment.roll_image, in_axes=(0, None))(frames, jnp.pi / 2)
+    np.testing.assert_allclose(rolled[:, 1:-1, 1:-1], np.rot90(frames, 1, axes=(1, 2))[:, 1:-1, 1:-1], atol=1e-9)
+
+
+def test_the_rolls_recover_the_state_and_average_a_pose_dependent_decoder_error_out(x64):
+    start, omega = ScipyRotation.random(random_state=3), np.array([0.05, -0.08, 0.03])
+    path = np.stack([(start * ScipyRotation.from_rotvec(j * omega)).as_matrix() for j in range(9)])
+    frames = render_as_the_camera(jnp.asarray(path))
+    guess = perturbed(path[0], omega, np.eye(3))
+    exact = state_fit.fit_initial_state(
+        render_as_the_camera, frames, guess, jnp.eye(3), 1.0, steps=12, substeps=4, rolls=4
+    )
+    assert rotation_error(exact.state.q, path[0]) < 1e-5 and float(exact.cost) < 1e-9
+    np.testing.assert_allclose(exact.state.pi, omega, atol=1e-6)
+
+    # A decoder that draws R turned about the view axis by 0.05 R[0, 0] rad: the error
+    # changes sign under a half-turn of the world about z, so the four rolls' errors cancel
+    # to first order while the frames alone pull the fit onto it.
+    def biased(rotations):
+        turn = augment.rotation_about_z(0.05 * rotations[:, 0, 0])
+        return render_as_the_camera(turn @ rotations)
+
+    plain = state_fit.fit_initial_state(biased, frames, guess, jnp.eye(3), 1.0, steps=12, substeps=4)
+    rolled = state_fit.fit_initial_state(biased, frames, guess, jnp.eye(3), 1.0, steps=12, substeps=4, rolls=4)
+    plain_error, rolled_error = rotation_error(plain.state.q, path[0]), rotation_error(rolled.state.q, path[0])
+    assert plain_error > 0.01 and rolled_error < plain_error / 5, (plain_error, rolled_error)
+
+
 def test_bad_arguments_are_named():
     frames = jnp.zeros((1, 16, 16, 3))
     guess = dynamics.RigidBodyState(q=jnp.array([1.0, 0, 0, 0]), pi=jnp.zeros(3))
@@ -99,6 +147,15 @@ def test_bad_arguments_are_named():
         state_fit.fit_initial_state(render, frames, guess, jnp.eye(3), 1.0, steps=1)
     with pytest.raises(ValueError, match="steps must be a non-negative int"):
         state_fit.fit_initial_state(render, jnp.zeros((3, 16, 16, 3)), guess, jnp.eye(3), 1.0, steps=-1)
+    with pytest.raises(ValueError, match="rolls must be 1, 2 or 4"):
+        state_fit.fit_initial_state(render, jnp.zeros((3, 16, 16, 3)), guess, jnp.eye(3), 1.0, steps=1, rolls=3)
+    with pytest.raises(ValueError, match=r"rolls=4 needs square frames .* got \(16, 12\)"):
+        state_fit.fit_initial_state(render, jnp.zeros((3, 16, 12, 3)), guess, jnp.eye(3), 1.0, steps=1, rolls=4)
+    for bad in (3, 0, True, 4.0):
+        with pytest.raises(ValueError, match="initial_state_fit_rolls must be 1, 2 or 4"):
+            model.ModelSpec(initial_state_fit_steps=5, initial_state_fit_rolls=bad)
+    with pytest.raises(ValueError, match="initial_state_fit_rolls=4 needs initial_state_fit_steps > 0"):
+        model.ModelSpec(initial_state_fit_rolls=4)
     with pytest.raises(ValueError, match="initial_state_fit_steps must be a non-negative integer"):
         model.ModelSpec(initial_state_fit_steps=-2)
     with pytest.raises(ValueError, match="needs dynamics='lie_poisson'"):
@@ -108,17 +165,18 @@ def test_bad_arguments_are_named():
 
 
 def _evaluation_rollout(
-    monkeypatch, encodings, fit_steps, symmetry_check=False, consensus_angle=0.0, starts=(), pair_starts=0
-):
+    monkeypatch, encodings, fit_steps, symmetry_check=False, consensus_angle=0.0, starts=(), pair_starts=0, rolls=1,
+    renderer=render,
+):  # fmt: skip
     """`evaluate.rollout_trajectory` of frames, jitted, the encoder answering ``encodings``, the blob decoder."""
     spec = model.ModelSpec(
         frame_dt=1.0, initial_state_frames=5, initial_state_fit_steps=fit_steps, rk4_substeps=4,
         initial_state_symmetry_check=symmetry_check, initial_state_consensus_angle=consensus_angle,
-        initial_state_consensus_starts=starts, initial_state_pair_starts=pair_starts,
+        initial_state_consensus_starts=starts, initial_state_pair_starts=pair_starts, initial_state_fit_rolls=rolls,
     )  # fmt: skip
     variables = model.init_variables(spec, key=jax.random.key(0))  # J = I at initialisation
     monkeypatch.setattr(model, "encode_sequence_for_decoding", lambda *args: (jnp.asarray(encodings), None, None))
-    monkeypatch.setattr(model, "decode", lambda spec, variables, rotations, **kwargs: (render(rotations), None))
+    monkeypatch.setattr(model, "decode", lambda spec, variables, rotations, **kwargs: (renderer(rotations), None))
     protocol = evaluate.Protocol(first_scored_frame=9, horizon=4)
     return jax.jit(lambda frames: evaluate.rollout_trajectory(spec, variables, frames, protocol))
 
@@ -150,6 +208,25 @@ def test_the_evaluation_s_fitted_state_continues_the_true_path_from_noisy_encodi
     turned = path @ ScipyRotation.from_rotvec([0.03, -0.04, 0.0]).as_matrix()
     followed = fitted_rollout(frames.at[:9].set(render(jnp.asarray(turned[:9]))))
     assert _worst_error(followed.predicted_rotations, turned[9:]) < 1e-4
+
+
+def test_the_evaluation_refits_its_kept_start_with_the_rolls(monkeypatch, x64):
+    # The decoder of the test above that draws R turned about the view axis by 0.05 R[0, 0]
+    # rad: fitted to the frames alone the rollout follows its error; refitted with the four
+    # rolls it continues the true path.
+    start, omega = ScipyRotation.random(random_state=5), np.array([0.04, 0.07, -0.05])
+    path = np.stack([(start * ScipyRotation.from_rotvec(j * omega)).as_matrix() for j in range(13)])
+    encodings = path @ ScipyRotation.from_rotvec(0.04 * np.random.default_rng(0).normal(size=(13, 3))).as_matrix()
+    frames = render_as_the_camera(jnp.asarray(path))
+
+    def biased(rotations):
+        return render_as_the_camera(augment.rotation_about_z(0.05 * rotations[:, 0, 0]) @ rotations)
+
+    plain = _evaluation_rollout(monkeypatch, encodings, fit_steps=10, renderer=biased)(frames)
+    rolled = _evaluation_rollout(monkeypatch, encodings, fit_steps=10, renderer=biased, rolls=4)(frames)
+    plain_error = _worst_error(plain.predicted_rotations, path[9:])
+    rolled_error = _worst_error(rolled.predicted_rotations, path[9:])
+    assert plain_error > 0.02 and rolled_error < plain_error / 5, (plain_error, rolled_error)
 
 
 def test_the_inertia_s_symmetries_are_the_identity_and_scipy_s_half_turns_about_its_principal_axes(x64):

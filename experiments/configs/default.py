@@ -113,6 +113,11 @@ def get_config() -> ml_collections.ConfigDict:
     # window's encodings, those whose unfitted rollouts draw the conditioning frames best
     # (so3jax/state_fit.py; evaluation only, needs initial_state_fit_steps; 0: none).
     config.model.initial_state_pair_starts = 0
+    # 2 or 4: the start that fit kept is fitted again to the conditioning frames and their
+    # rolls by quarter turns, each against the decoder at the rolled pose (the camera's roll
+    # is an exact symmetry of the frames; so3jax/state_fit.py; evaluation only, needs
+    # initial_state_fit_steps; 1: the frames alone).
+    config.model.initial_state_fit_rolls = 1
     # "lie_poisson" (the model) or the paper's baselines "lstm" and "neural_ode"
     # (so3jax/baselines.py; configs lstm.py and neural_ode.py).
     config.model.dynamics = "lie_poisson"

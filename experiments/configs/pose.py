@@ -91,6 +91,17 @@ def get_config(preset: str = "uniform_prism"):
     # prism 3.03 and nu prism 3.30 unchanged; two such starts the same as one on all three);
     # BUILD_NOTES.md, "A start from a pair of the window's encodings".
     config.model.initial_state_pair_starts = 1
+    # The start the fit kept, fitted again (ten more iterations) to the conditioning frames
+    # and their three quarter-turn rolls, each against the decoder at R_z(k pi/2) R: the
+    # camera's roll is an exact symmetry of the frames, and the decoder's errors, which
+    # depend on the pose and had steered the state (the fit from the aligned true state
+    # drifted 0.099 rad by step 30, the true state's rollout 0.020), average out
+    # (so3jax/state_fit.py). Chosen on validation at four rounds with the pair start:
+    # uniform prism 30-step MSE 3.03 -> 2.79 (two rolls) -> 2.49 (four), uniform cube
+    # 3.09 -> 2.34, nu prism 3.30 -> 2.46; every start fitted with the rolls gave the
+    # uniform prism's 2.49 too, at twice the cost; BUILD_NOTES.md, "The fit with the
+    # frames' quarter-turn rolls".
+    config.model.initial_state_fit_rolls = 4
     # After the fine-tuning, the decoder alone on the encoder's own rotations
     # (so3jax/decoder_refit.py; 515 s with the cores shared). Chosen on validation (nu prism, with the
     # state fitted to the pixels: floor 5.43, 5.21 and 4.93 at 3000, 6000 and 12000 steps,

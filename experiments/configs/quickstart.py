@@ -47,6 +47,8 @@ def get_config():
     config.model.initial_state_consensus_starts = ()
     # pose.py's pair start, likewise: a two-frame window's one pair is its own start.
     config.model.initial_state_pair_starts = 0
+    # pose.py's rolls: off, as the quickstart's figures were measured (not evaluated with them).
+    config.model.initial_state_fit_rolls = 1
     # The rollout's state fitted to the two conditioning frames' pixels at evaluation, as in
     # pose.py (so3jax/state_fit.py). Chosen on validation: evaluated on one quickstart
     # checkpoint, the 30-step MSE 44.38 -> 23.02 (README.md, "Two commands").
