@@ -121,8 +121,9 @@ class ModelSpec:
         ``initial_state_fit_steps`` more iterations, to the conditioning frames and their
         rolls by ``k < rolls`` quarter turns, each against the decoder at ``R_z(k pi/2) R``
         (the camera's exact roll symmetry, `so3jax.state_fit`): the decoder's
-        pose-dependent errors average instead of steering the state (evaluation only, 1:
-        the frames alone, the paper's).
+        pose-dependent errors average instead of steering the state. It needs a latent
+        whose world frame is the camera's (the pose-first stage's; a config refuses it
+        without that stage); evaluation only, 1: the frames alone, the paper's.
     """
 
     image_size: int = 28

@@ -46,7 +46,10 @@ counter-clockwise in its plane is, pixel for pixel, the frame of ``R_z(pi/2) R``
 decoder's drawings at ``R_z(k pi/2) R_j`` with the frames rolled ``k`` quarter turns,
 ``k < rolls``: the same six unknowns, ``rolls`` times the evidence, drawn at poses the
 decoder errs at differently, so its errors average rather than steer the state (as
-test-time augmentation by a known symmetry does).
+test-time augmentation by a known symmetry does). The latent's world frame must be the
+camera's for ``R_z`` to be the roll: the pose-first stage's search renders through the
+scene's camera and gives it (the aligned world rotation of its runs is within 0.006 rad
+of the identity); an encoder trained end to end from a random start learns its own.
 """
 
 from collections.abc import Callable

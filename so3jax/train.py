@@ -194,6 +194,13 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
             "config.decoder_refit.rigid_start='labels' starts the windows from the pose-first stage's labels, "
             "which needs config.pose_init.enabled; use 'middle' or 'trajectory' without it"
         )
+    rolls = int(config.model.get("initial_state_fit_rolls", 1))
+    if rolls > 1 and not pose_first:
+        raise ValueError(
+            f"config.model.initial_state_fit_rolls={rolls} draws the decoder at R_z(k pi/2) R, the frame rolled k "
+            "quarter turns only where the latent's world frame is the camera's, which the pose-first stage's "
+            "search through the scene's camera gives; needs config.pose_init.enabled"
+        )
     size_problem = networks.image_size_problem(config.dataset.generation.image_size, config.model.decoder_kind)
     if size_problem:
         raise ValueError(

@@ -176,7 +176,6 @@ def evaluated_workdir(tmp_path_factory):
         [
             sys.executable, "-m", "experiments.evaluate", f"--workdir={workdir}", "--initial_state_fit_steps=1",
             "--initial_state_symmetry_check", "--initial_state_consensus_starts=0.3,0.5",
-            "--initial_state_fit_rolls=4",
         ],
         cwd=REPO, check=True, capture_output=True, text=True,
     )  # fmt: skip
@@ -236,8 +235,7 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
     assert result["latent_val"]["inertia"]["learned_normalised_moments"] == inertia["learned_normalised_moments"]
     assert (
         "Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step), encodings turned by J's symmetries "
-        "to agree, the fit's starts from the window's consensus at 0.3/0.5 rad too, the lowest pixel cost kept, "
-        "the kept start refitted with the frames' 4 quarter-turn rolls) "
+        "to agree, the fit's starts from the window's consensus at 0.3/0.5 rad too, the lowest pixel cost kept) "
         "at step 8 (latest); 6 dynamics parameters, 2 conditioning frames" in stdout
     )
     # Two encodings always agree with their own line: every consensus start is the window's
@@ -251,7 +249,7 @@ def test_eval_json_holds_every_figure_with_its_provenance(evaluated_workdir):
         result["method"]["initial_state_fit_steps"] == 1 and result["config"]["model"]["initial_state_fit_steps"] == 1
     )
     assert result["method"]["initial_state_symmetry_check"] is True
-    assert result["method"]["initial_state_fit_rolls"] == 4 and result["config"]["model"]["initial_state_fit_rolls"] == 4
+    assert result["method"]["initial_state_fit_rolls"] == 1
     assert result["config"]["model"]["initial_state_symmetry_check"] is True
 
 
@@ -262,6 +260,9 @@ def test_a_bad_fit_override_is_named_before_the_evaluation_starts(evaluated_work
         report.evaluate_workdir(workdir, initial_state_fit_steps=-3)
     with pytest.raises(ValueError, match=r"config\.model\.initial_state_consensus_starts must be angles in \(0, pi\)"):
         report.evaluate_workdir(workdir, initial_state_consensus_starts=(0.3, 4.0))
+    # The run learned its latent end to end: its world frame is its own, not the camera's.
+    with pytest.raises(ValueError, match=r"initial_state_fit_rolls=4 .* needs config\.pose_init\.enabled"):
+        report.evaluate_workdir(workdir, initial_state_fit_rolls=4)
     # The run's two-frame window has one pair, the window itself: the command line names it.
     refused = subprocess.run(
         [sys.executable, "-m", "experiments.evaluate", f"--workdir={workdir}", "--initial_state_pair_starts=1"],
@@ -307,8 +308,7 @@ def test_the_table_prints_the_run_with_reference_rows(evaluated_workdir):
     test_row = result["pixel_mse"]["test"]["prediction"]
     assert (
         "| Ours (Lie-Poisson) (state fitted to the conditioning pixels (1 step), encodings turned by J's symmetries "
-        "to agree, the fit's starts from the window's consensus at 0.3/0.5 rad too, the lowest pixel cost kept, "
-        "the kept start refitted with the frames' 4 quarter-turn rolls) | "
+        "to agree, the fit's starts from the window's consensus at 0.3/0.5 rad too, the lowest pixel cost kept) | "
         in table
     )
     assert f"{test_row['mean']:.2f} ± {test_row['std']:.2f}" in table

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation as ScipyRotation
 
 from experiments.configs import test as test_config
 from so3jax import decoder_refit, inertia, model, pose_init, pose_search, train, trajectory_fit
+from so3jax import report as report_module
 
 TINY_POSE_INIT = dict(
     enabled=True, search_trajectories=2, grid_size=256, num_neighbours=8, num_splats=16, search_rounds=2,
@@ -77,6 +78,18 @@ def test_a_pose_first_run_starts_from_its_stages_and_reuses_them_on_resume(pose_
         config.training.num_steps = 6
     state = train.train_and_evaluate(config, workdir)
     assert int(jax.device_get(state.step)) == 6
+
+
+def test_a_pose_first_run_evaluates_with_the_rolls(pose_first_run):
+    # The evaluation's whole path with both (their mathematics: tests/test_state_fit.py).
+    config, workdir, _ = pose_first_run
+    (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")  # as experiments.run does
+    result = report_module.evaluate_workdir(
+        workdir, show_progress=False, initial_state_fit_steps=1, initial_state_fit_rolls=4
+    )
+    assert result["method"]["initial_state_fit_rolls"] == 4
+    assert "the kept start refitted with the frames' 4 quarter-turn rolls" in result["method"]["label"]
+    assert all(np.isfinite(row["mean"]) for rows in result["pixel_mse"].values() for row in rows.values())
 
 
 def test_stage_settings_carry_every_earlier_stage_and_the_frames():
