@@ -262,7 +262,7 @@ def test_a_bad_fit_override_is_named_before_the_evaluation_starts(evaluated_work
         report.evaluate_workdir(workdir, initial_state_consensus_starts=(0.3, 4.0))
     # The run learned its latent end to end: its world frame is its own, not the camera's.
     with pytest.raises(ValueError, match=r"initial_state_fit_rolls=4 .* needs config\.pose_init\.enabled"):
-        report.evaluate_workdir(workdir, initial_state_fit_rolls=4)
+        report.evaluate_workdir(workdir, initial_state_fit_steps=1, initial_state_fit_rolls=4)
     # The run's two-frame window has one pair, the window itself: the command line names it.
     refused = subprocess.run(
         [sys.executable, "-m", "experiments.evaluate", f"--workdir={workdir}", "--initial_state_pair_starts=1"],
