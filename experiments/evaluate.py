@@ -3,7 +3,7 @@
     python -m experiments.evaluate --workdir=runs/cpu/uniform_prism/model [--checkpoint=best]
         [--initial_state_fit_steps=N] [--[no]initial_state_symmetry_check] [--initial_state_consensus_angle=RAD]
         [--initial_state_consensus_starts=RAD,...|none] [--initial_state_pair_starts=N]
-        [--initial_state_fit_rolls=1|2|4]
+        [--initial_state_fit_rolls=1|2|4] [--noscore_train]
 
 Scores the train and test splits with the paper's 30-step rollout protocol (the frames
 are in so3jax/evaluate.py's docstring), writes ``DIR/eval.json`` and ``DIR/figures/``
@@ -78,6 +78,14 @@ _FIT_ROLLS = flags.DEFINE_integer(
 )
 
 
+_SCORE_TRAIN = flags.DEFINE_boolean(
+    "score_train",
+    True,
+    "Roll out the training split too; --noscore_train scores validation and test alone (the training "
+    "split's rows choose nothing, and with the default's state fit it is two thirds of the time).",
+)
+
+
 def _angles(values: list[str] | None) -> tuple[float, ...] | None:
     """The ``--initial_state_consensus_starts`` angles, or None when the flag is not given."""
     if values is None:
@@ -109,6 +117,7 @@ def main(argv):
             initial_state_consensus_starts=_angles(_CONSENSUS_STARTS.value),
             initial_state_pair_starts=_PAIR_STARTS.value,
             initial_state_fit_rolls=_FIT_ROLLS.value,
+            score_train=_SCORE_TRAIN.value,
             notify=print,
         )
     except command_line.USER_ERRORS as error:

@@ -705,6 +705,7 @@ def evaluate_workdir(
     initial_state_consensus_starts: tuple[float, ...] | None = None,
     initial_state_pair_starts: int | None = None,
     initial_state_fit_rolls: int | None = None,
+    score_train: bool = True,
     notify=logging.warning,
 ) -> dict:
     """Evaluates a trained run and writes ``eval.json`` and ``figures/`` into its workdir.
@@ -731,6 +732,9 @@ def evaluate_workdir(
         (`so3jax.state_fit.pair_lines`; evaluation only, as the fit).
       initial_state_fit_rolls: overrides the run's ``config.model.initial_state_fit_rolls``
         (`so3jax.state_fit`, the frames' quarter-turn rolls; evaluation only, as the fit).
+      score_train: roll out the training split too (its rows choose nothing; with the
+        default's state fit it is two thirds of the evaluation's time). The tables print
+        "–" for a train column an eval.json lacks.
       notify: receives the lines about skipped checkpoints and a torn metrics line.
 
     Returns:
@@ -768,7 +772,7 @@ def evaluate_workdir(
     mean_image = evaluate.mean_training_image(dataset.images[splits["train"]])
     rows, results, seconds = {}, {}, {}
     batched = evaluate.split_function(spec, protocol)  # one compile for the three splits
-    for split in ("train", "val", "test"):
+    for split in ("train", "val", "test") if score_train else ("val", "test"):
         if not len(splits[split]):
             continue
         tick = time.perf_counter()

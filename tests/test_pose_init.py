@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as ScipyRotation
 
+from experiments import table
 from experiments.configs import test as test_config
 from so3jax import decoder_refit, inertia, model, pose_init, pose_search, train, trajectory_fit
 from so3jax import report as report_module
@@ -85,11 +86,18 @@ def test_a_pose_first_run_evaluates_with_the_rolls(pose_first_run):
     config, workdir, _ = pose_first_run
     (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")  # as experiments.run does
     result = report_module.evaluate_workdir(
-        workdir, show_progress=False, initial_state_fit_steps=1, initial_state_fit_rolls=4
+        workdir, show_progress=False, initial_state_fit_steps=1, initial_state_fit_rolls=4, score_train=False
     )
     assert result["method"]["initial_state_fit_rolls"] == 4
     assert "the kept start refitted with the frames' 4 quarter-turn rolls" in result["method"]["label"]
     assert all(np.isfinite(row["mean"]) for rows in result["pixel_mse"].values() for row in rows.values())
+    # Without the training split (score_train=False): its rows and its seconds are absent, and
+    # the table prints a dash in its column.
+    assert set(result["pixel_mse"]) == {"val", "test"} and set(result["initial_state_starts"]) == {"val", "test"}
+    assert set(result["protocol"]["seconds_per_split"]) == {"val", "test"}
+    result["workdir"] = str(workdir)
+    row = next(line for line in table.table_1([result]).splitlines() if "Ours" in line)
+    assert row.split(" | ")[2] == "–"
 
 
 def test_stage_settings_carry_every_earlier_stage_and_the_frames():
