@@ -97,7 +97,7 @@ def get_config(preset: str = "uniform_prism"):
     # depend on the pose and had steered the state (the fit from the aligned true state
     # drifted 0.099 rad by step 30, the true state's rollout 0.020), average out
     # (so3jax/state_fit.py). Chosen on validation at four rounds with the pair start:
-    # uniform prism 30-step MSE 3.03 -> 2.79 (two rolls) -> 2.49 (four), uniform cube
+    # uniform prism 30-step MSE 3.03 -> 2.79 (two rolls, a quarter turn) -> 2.49 (four), uniform cube
     # 3.09 -> 2.34, nu prism 3.30 -> 2.46; every start fitted with the rolls gave the
     # uniform prism's 2.49 too, at twice the cost; BUILD_NOTES.md, "The fit with the
     # frames' quarter-turn rolls".
