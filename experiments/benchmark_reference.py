@@ -50,6 +50,20 @@ ratio of medians and as the median of per-round ratios. In every round they are 
 right beside the paper-architecture step and the paper's step of that shape (order
 ``so3jax, fine-tune, amortise, amortise-encoder, paper``, reversed every other round),
 after compiling and two warm-up steps each. Without the flag none of this runs and the output is as before.
+
+``--layers`` also times each of the architecture's eight convolutions alone
+(`experiments.train_step_timing.CONV_LAYERS`) at each ``--layer_images`` count (80: one
+of training's chunks; 320: the paper's one call for the encoder at 32 x 10), forward and
+backward (the kernel, bias and input gradients; no input gradient for the first encoder
+layer, whose input is the images): so3jax's layer as training computes it
+(`so3jax.layers.conv2d` or `upsample_conv2d` with the spec's ``conv_impl``, each part
+jitted alone) against the paper's ``Conv2d`` / stride-1 ``ConvTranspose2d`` through
+torch's own ops (``conv2d``, ``conv_transpose2d``, ``aten.convolution_backward``) in the
+worker, on random tensors of the same shapes. Rounds interleave the two sides layer by
+layer, ``--steps`` calls each, after ``--layer_settle`` seconds of waiting (so the other
+side's worker threads have stopped spinning). It prints the median milliseconds of each
+part, their ratio, and each network's sums: which layers the paper's oneDNN kernels run
+faster. ``--shapes=`` (empty) times the layers alone.
 """
 
 import os
@@ -76,6 +90,7 @@ import pathlib  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
+import time  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -83,7 +98,13 @@ import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
 from experiments.configs import pose  # noqa: E402
-from experiments.train_step_timing import CompiledAmortiseStep, CompiledTrainStep, training_spec  # noqa: E402
+from experiments.train_step_timing import (  # noqa: E402
+    CONV_LAYERS,
+    CompiledAmortiseStep,
+    CompiledTrainStep,
+    JaxConvLayer,
+    training_spec,
+)
 from so3jax import so3  # noqa: E402
 
 _REFERENCE = flags.DEFINE_string("reference", None, "checkout of the paper's public code", required=True)
@@ -95,6 +116,15 @@ _THREADS = flags.DEFINE_integer("threads", 0, "cores for both sides (0: every co
 _SEED = flags.DEFINE_integer("seed", 0, "seed of the random windows")
 _POSE_FIRST = flags.DEFINE_boolean(
     "pose_first", False, "also time the pose-first fine-tuning and amortise steps (experiments/configs/pose.py)"
+)
+_LAYERS = flags.DEFINE_boolean(
+    "layers", False, "also time every convolution layer alone, forward and backward, on both sides"
+)
+_SETTLE = flags.DEFINE_float(
+    "layer_settle", 0.1, "seconds to wait before each side's layer calls with --layers (idle worker threads)"
+)
+_LAYER_IMAGES = flags.DEFINE_list(
+    "layer_images", ["80", "320"], "images a layer call with --layers (80: one of training's chunks)"
 )
 
 # Frames the amortise step draws its batches from: only a gather of its batch reads them.
@@ -113,6 +143,17 @@ def parse_shape(text: str) -> tuple[int, int]:
     if batch < 1 or frames < 3:
         raise app.UsageError(f"--shapes: {text!r} needs a batch >= 1 and >= 3 frames")
     return batch, frames
+
+
+def parse_count(text: str) -> int:
+    """``"80"`` -> 80; raises `app.UsageError` naming ``--layer_images`` otherwise."""
+    try:
+        count = int(text)
+    except ValueError:
+        count = 0
+    if count < 1:
+        raise app.UsageError(f"--layer_images: {text!r} is not a positive number of images")
+    return count
 
 
 def check_inputs() -> None:
@@ -229,6 +270,64 @@ def pose_report(shape: tuple[int, int], steps: dict, seconds: dict) -> None:
     )
 
 
+def time_layers(worker: TorchWorker, impl: str, counts: list[int], rounds: int, repeats: int, seed: int) -> dict:
+    """Every `CONV_LAYERS` layer at each image count, both sides, in interleaved rounds.
+
+    Returns:
+      ``seconds[(count, layer name)][side][part]``: every timed call's wall seconds, side
+      ``"so3jax"`` or ``"paper"``, part ``"forward"`` or ``"backward"``.
+    """
+    own = {}
+    for count in counts:
+        for index, layer in enumerate(CONV_LAYERS):
+            own[count, layer.name] = JaxConvLayer(layer, count, impl, seed + index)
+            worker.request(
+                op="layer", name=f"{count}:{layer.name}", images=count, seed=seed + index, repeats=1,
+                **layer.worker_request(),
+            )  # fmt: skip
+    seconds = {key: {side: {"forward": [], "backward": []} for side in ("so3jax", "paper")} for key in own}
+    for index in range(rounds):
+        for (count, name), timer in own.items():
+            for side in ("so3jax", "paper") if index % 2 == 0 else ("paper", "so3jax"):
+                time.sleep(_SETTLE.value)  # the other side's worker threads stop spinning
+                if side == "so3jax":
+                    timed = timer.time(repeats)
+                else:
+                    timed = worker.request(op="layer", name=f"{count}:{name}", repeats=repeats)
+                for part in ("forward", "backward"):
+                    seconds[count, name][side][part].extend(timed[part])
+    return seconds
+
+
+def layer_report(counts: list[int], seconds: dict) -> None:
+    """Prints each layer's median forward and backward on both sides, and per network."""
+    median_ms = lambda values: 1e3 * statistics.median(values)  # noqa: E731
+    for count in counts:
+        print(f"convolution layers alone, {count} images a call (ms; backward: the kernel, bias and input gradients):")
+        print(
+            f"{'layer':28s} {'so3jax fwd':>10s} {'paper fwd':>10s} {'so3jax bwd':>10s} {'paper bwd':>10s} {'ratio':>6s}"
+        )
+        totals = {}
+        for layer in CONV_LAYERS:
+            parts = seconds[count, layer.name]
+            row = [median_ms(parts[side][part]) for part in ("forward", "backward") for side in ("so3jax", "paper")]
+            network = layer.name.split("/")[0]
+            totals[network] = [a + b for a, b in zip(totals.get(network, [0.0] * 4), row, strict=True)]
+            label = layer.name + ("" if layer.input_grad else " *")
+            print(
+                f"{label:28s} {row[0]:10.2f} {row[1]:10.2f} {row[2]:10.2f} {row[3]:10.2f} {(row[1] + row[3]) / (row[0] + row[2]):6.2f}"
+            )
+        for network, row in totals.items():
+            print(
+                f"{network + ', sum':28s} {row[0]:10.2f} {row[1]:10.2f} {row[2]:10.2f} {row[3]:10.2f} {(row[1] + row[3]) / (row[0] + row[2]):6.2f}"
+            )
+    print(
+        "ratio: the paper's forward + backward over so3jax's (> 1: so3jax is faster). *: no input gradient "
+        "(the images are not differentiated). so3jax's upsampling layers take the low-resolution input "
+        "(polyphase, `so3jax.layers.upsample_conv2d`); the paper's ConvTranspose2d the max-unpooled one."
+    )
+
+
 def _pose_steps(config, windows: np.ndarray, seed: int) -> dict:
     """The pose-first fine-tuning step on ``windows`` and the amortise step on random frames, compiled.
 
@@ -259,6 +358,7 @@ def main(argv):
         if pose_shape not in shapes:
             shapes.append(pose_shape)  # the paper's step the pose-first steps are compared with
     spec = training_spec()
+    counts = [parse_count(text) for text in _LAYER_IMAGES.value] if _LAYERS.value else []
     load_before = os.getloadavg()
     worker = TorchWorker(_TORCH_PYTHON.value, _REFERENCE.value, _CORES)
     try:
@@ -316,15 +416,19 @@ def main(argv):
                     else:
                         timed = pose_steps[side].time_steps(_STEPS.value)
                     seconds[side].setdefault(name, []).append(timed)
+        layer_seconds = time_layers(worker, spec.conv_impl, counts, _ROUNDS.value, _STEPS.value, _SEED.value)
     finally:
         worker.close()
     print(
-        f"{_ROUNDS.value} rounds x {_STEPS.value} steps a side and shape; load average (1 min) "
+        f"{_ROUNDS.value} rounds x {_STEPS.value} steps (or layer calls) a side and shape; load average (1 min) "
         f"{load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after, on {os.cpu_count()} CPUs"
     )
-    report(shapes, seconds)
+    if shapes:
+        report(shapes, seconds)
     if pose_shape is not None:
         pose_report(pose_shape, pose_steps, seconds)
+    if counts:
+        layer_report(counts, layer_seconds)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,9 @@ Protocol: one JSON object a line on stdin, one reply a line on the original stdo
 ``{"op": "setup", "name", "windows": path.npy (B, tau, H, W, 3) float32, "warmup"}``
 builds a fresh model for that batch and runs the warm-up steps;
 ``{"op": "time", "name", "steps"}`` replies ``{"seconds": [...]}``, one wall time a step;
+``{"op": "layer", "name", "repeats"}`` times one convolution alone (`ConvLayerTimer`; the
+first request of a name also carries ``transposed, cin, cout, side, images, input_grad,
+seed`` and builds it) and replies ``{"forward": [...], "backward": [...]}``;
 ``{"op": "exit"}``.
 """
 
@@ -113,6 +116,54 @@ class PaperTrainStep:
         return float(loss.detach())
 
 
+class ConvLayerTimer:
+    """One of the paper's convolutions alone (``Conv2d``, or a stride-1 ``ConvTranspose2d``) on random tensors.
+
+    The forward is ``torch.nn.functional.conv2d`` / ``conv_transpose2d`` under ``no_grad``;
+    the backward is ``torch.ops.aten.convolution_backward``, the op autograd calls for
+    these layers, asked for the kernel and bias gradients and, with ``input_grad``, the
+    input's.
+    """
+
+    def __init__(self, request: dict):
+        import torch
+
+        generator = torch.Generator().manual_seed(request["seed"])
+        cin, cout, side, images = request["cin"], request["cout"], request["side"], request["images"]
+        self.transposed, self.cout = request["transposed"], cout
+        self.mask = [request["input_grad"], True, True]
+        self.x = torch.randn(images, cin, side, side, generator=generator)
+        weight_shape = (cin, cout, 3, 3) if self.transposed else (cout, cin, 3, 3)
+        self.weight = torch.randn(*weight_shape, generator=generator)
+        self.bias = torch.randn(cout, generator=generator)
+        out_side = side + 2 if self.transposed else side - 2
+        self.dy = torch.randn(images, cout, out_side, out_side, generator=generator)
+
+    def forward(self):
+        import torch
+
+        with torch.no_grad():
+            op = torch.nn.functional.conv_transpose2d if self.transposed else torch.nn.functional.conv2d
+            return op(self.x, self.weight, self.bias)
+
+    def backward(self):
+        import torch
+
+        return torch.ops.aten.convolution_backward(
+            self.dy, self.x, self.weight, [self.cout], [1, 1], [0, 0], [1, 1], self.transposed, [0, 0], 1, self.mask
+        )
+
+    def time(self, repeats: int) -> dict:
+        """``{"forward": [...], "backward": [...]}``: wall seconds, ``repeats`` calls each."""
+        seconds = {"forward": [], "backward": []}
+        for part, call in (("forward", self.forward), ("backward", self.backward)):
+            for _ in range(repeats):
+                start = time.perf_counter()
+                call()
+                seconds[part].append(time.perf_counter() - start)
+        return seconds
+
+
 def main():
     """Serves the JSON-lines protocol of the module docstring."""
     parser = argparse.ArgumentParser()
@@ -132,7 +183,7 @@ def main():
     import train_devs_v2 as script
 
     replies.write(json.dumps({"torch": torch.__version__, "threads": torch.get_num_threads(), "shims": shims}) + "\n")
-    steps = {}
+    steps, layers = {}, {}
     for line in sys.stdin:
         request = json.loads(line)
         if request["op"] == "exit":
@@ -149,6 +200,11 @@ def main():
                 step.step()
                 seconds.append(time.perf_counter() - start)
             replies.write(json.dumps({"seconds": seconds}) + "\n")
+        elif request["op"] == "layer":
+            if request["name"] not in layers:
+                layers[request["name"]] = ConvLayerTimer(request)
+                layers[request["name"]].time(1)
+            replies.write(json.dumps(layers[request["name"]].time(request["repeats"])) + "\n")
 
 
 if __name__ == "__main__":

@@ -5,6 +5,8 @@ on the default recipe, or, through `CompiledTrainStep.from_config`, on any confi
 and recipe (`experiments/configs/pose.py`: the pose-first fine-tuning step).
 `CompiledAmortiseStep` is the pose-first amortise step
 (`so3jax.pose_init.make_amortise_step`, the step `so3jax.pose_init.amortise` trains with).
+`CONV_LAYERS` are the architecture's eight convolutions and `JaxConvLayer` one of them
+alone, its forward and its backward jitted apart (`experiments.benchmark_reference --layers`).
 
 No flags and no XLA set-up here: the entry points (`experiments.benchmark_train_step`,
 `experiments.benchmark_reference`, `experiments.benchmark_variants`,
@@ -12,6 +14,8 @@ No flags and no XLA set-up here: the entry points (`experiments.benchmark_train_
 importing jax, as `experiments.run` does.
 """
 
+import dataclasses
+import functools
 import statistics
 import time
 
@@ -21,7 +25,7 @@ import ml_collections
 import numpy as np
 
 from experiments.configs import default
-from so3jax import data, model, networks, pose_init, train, train_step
+from so3jax import data, layers, model, networks, pose_init, train, train_step
 
 # Encoder (in, out, output side) and mirror decoder convolutions at 28 x 28.
 _ENCODER_CONVS = ((3, 16, 26), (16, 16, 24), (16, 32, 10), (32, 32, 8))
@@ -232,3 +236,91 @@ class CompiledAmortiseStep(_TimedSteps):
         self.index += 1
         jax.block_until_ready((self.params, self.batch_stats, self.opt_state))
         return {"rotation_loss_rad": angle, **({"reconstruction_mse": mse[0]} if mse else {})}
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvLayer:
+    """One convolution of the paper's architecture at 28 x 28, as each side computes it.
+
+    so3jax's decoder convolves the nearest-2x upsampling of a block's input in one
+    polyphase operation (`so3jax.layers.upsample_conv2d`) where the paper max-unpools and
+    then runs a ``ConvTranspose2d``: with ``upsample`` the paper's side is timed on the
+    unpooled input (twice the side; the unpooling itself is left out).
+
+    Attributes:
+      name: the layer's path in so3jax's networks.
+      cin, cout: channels in and out.
+      side: so3jax's input side.
+      padding: ``"VALID"`` (the encoder's ``Conv2d``) or ``"FULL"`` (the decoder's stride-1
+        ``ConvTranspose2d``).
+      upsample: so3jax convolves the nearest-2x upsampling of its input.
+      input_grad: the backward pass computes the input's gradient (not for the first
+        encoder layer: training never differentiates the images).
+    """
+
+    name: str
+    cin: int
+    cout: int
+    side: int
+    padding: str
+    upsample: bool = False
+    input_grad: bool = True
+
+    def worker_request(self) -> dict:
+        """The paper's layer, for the torch worker's ``layer`` request."""
+        side = 2 * self.side if self.upsample else self.side
+        return {
+            "transposed": self.padding == "FULL", "cin": self.cin, "cout": self.cout, "side": side,
+            "input_grad": self.input_grad,
+        }  # fmt: skip
+
+
+CONV_LAYERS = (
+    ConvLayer("Encoder/block_0/Conv3x3_0", 3, 16, 28, "VALID", input_grad=False),
+    ConvLayer("Encoder/block_0/Conv3x3_1", 16, 16, 26, "VALID"),
+    ConvLayer("Encoder/block_1/Conv3x3_0", 16, 32, 12, "VALID"),
+    ConvLayer("Encoder/block_1/Conv3x3_1", 32, 32, 10, "VALID"),
+    ConvLayer("Decoder/block_0/Conv3x3_0", 32, 32, 4, "FULL", upsample=True),
+    ConvLayer("Decoder/block_0/Conv3x3_1", 32, 16, 10, "FULL"),
+    ConvLayer("Decoder/block_1/Conv3x3_0", 16, 16, 12, "FULL", upsample=True),
+    ConvLayer("Decoder/block_1/Conv3x3_1", 16, 3, 26, "FULL"),
+)
+
+
+class JaxConvLayer:
+    """so3jax's side of a `ConvLayer`: its forward and its backward, each jitted alone.
+
+    The backward is the layer's VJP (``jax.vjp`` under ``jit``: XLA drops the forward, whose
+    output it does not use) for the kernel, the bias and, with ``input_grad``, the input.
+    """
+
+    def __init__(self, layer: ConvLayer, images: int, impl: str, seed: int):
+        rng = np.random.default_rng(seed)
+        op = functools.partial(
+            layers.upsample_conv2d if layer.upsample else layers.conv2d, padding=layer.padding, impl=impl
+        )
+        self.x = jnp.asarray(rng.normal(size=(images, layer.side, layer.side, layer.cin)), jnp.float32)
+        self.kernel = jnp.asarray(rng.normal(size=(3, 3, layer.cin, layer.cout)), jnp.float32)
+        self.bias = jnp.asarray(rng.normal(size=(layer.cout,)), jnp.float32)
+        self.forward = jax.jit(op)
+        y = self.forward(self.x, self.kernel, self.bias)
+        self.dy = jnp.asarray(rng.normal(size=y.shape), jnp.float32)
+        if layer.input_grad:
+            self.backward = jax.jit(lambda x, k, b, dy: jax.vjp(op, x, k, b)[1](dy))
+        else:
+            self.backward = jax.jit(lambda x, k, b, dy: jax.vjp(lambda k, b: op(x, k, b), k, b)[1](dy))
+        self.time(1)
+
+    def time(self, repeats: int) -> dict:
+        """``{"forward": [...], "backward": [...]}``: wall seconds, ``repeats`` calls each."""
+        seconds = {"forward": [], "backward": []}
+        calls = {
+            "forward": lambda: self.forward(self.x, self.kernel, self.bias),
+            "backward": lambda: self.backward(self.x, self.kernel, self.bias, self.dy),
+        }
+        for part, call in calls.items():
+            for _ in range(repeats):
+                start = time.perf_counter()
+                jax.block_until_ready(call())
+                seconds[part].append(time.perf_counter() - start)
+        return seconds

@@ -1,10 +1,12 @@
 """experiments.train_step_timing: the steps the benchmarks time are the ones training builds."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from experiments.configs import pose
-from experiments.train_step_timing import CompiledAmortiseStep, CompiledTrainStep
+from experiments.train_step_timing import CONV_LAYERS, CompiledAmortiseStep, CompiledTrainStep
 
 
 def _host(tree):
@@ -45,3 +47,35 @@ def test_the_timed_encoder_phase_moves_the_encoder_alone():
                                                      _host(timed.params[name]))))
              for name in ("encoder", "decoder")}  # fmt: skip
     assert moved["encoder"] > 0 and moved["decoder"] == 0, moved
+
+
+@pytest.mark.parametrize("layer", CONV_LAYERS, ids=lambda layer: layer.name)
+def test_each_timed_layer_is_the_networks_convolution_with_the_xla_gradients(layer):
+    from experiments import train_step_timing
+    from so3jax import layers, networks
+
+    network = networks.Encoder() if layer.name.startswith("Encoder") else networks.Decoder()
+    inputs = jnp.zeros((2, 28, 28, 3)) if layer.name.startswith("Encoder") else jnp.zeros((2, 6))
+    shapes = jax.eval_shape(lambda: network.init(jax.random.key(0), inputs, train=True))["params"]
+    block, conv = layer.name.split("/")[1:]
+    assert shapes[block][conv]["kernel"].shape == (3, 3, layer.cin, layer.cout)
+
+    timed = train_step_timing.JaxConvLayer(layer, images=2, impl="matmul_vjp", seed=0)
+    convs = train_step_timing._ENCODER_CONVS + train_step_timing._MIRROR_CONVS
+    out_side = convs[CONV_LAYERS.index(layer)][2]
+    assert timed.dy.shape == (2, out_side, out_side, layer.cout)
+    paper = layer.worker_request()  # the paper's layer maps its input to the same output side
+    assert paper["side"] + (2 if paper["transposed"] else -2) == out_side
+
+    op = layers.upsample_conv2d if layer.upsample else layers.conv2d
+    plain = lambda x, k, b: op(x, k, b, padding=layer.padding, impl="xla")  # noqa: E731
+    _, vjp = jax.vjp(plain, timed.x, timed.kernel, timed.bias)
+    expected = vjp(timed.dy) if layer.input_grad else vjp(timed.dy)[1:]
+    got = timed.backward(timed.x, timed.kernel, timed.bias, timed.dy)
+    assert len(got) == len(expected) == (3 if layer.input_grad else 2)
+    for g, e in zip(got, expected, strict=True):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(e), rtol=1e-4, atol=1e-4 * float(np.abs(e).max()))
+    np.testing.assert_allclose(
+        np.asarray(timed.forward(timed.x, timed.kernel, timed.bias)),
+        np.asarray(plain(timed.x, timed.kernel, timed.bias)), rtol=1e-4, atol=1e-4,
+    )  # fmt: skip
