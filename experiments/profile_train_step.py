@@ -11,6 +11,13 @@ through its ``op_name`` metadata to a layer (``Encoder/block_0/Conv3x3_1``,
 ``Decoder/BatchNorm_2``, ``dynamics`` for the ODE solve, ``rest`` for the loss,
 optimiser and glue) and a direction (``bwd`` under JAX's transpose, else ``fwd``). Times
 are thread-seconds (summed over XLA's worker threads) a step; ``share`` is of the total.
+
+What the trace does not show: XLA's CPU convolutions (the forwards and the input
+gradients of `so3jax.layers`' ``matmul_vjp``, which are ``lax`` convolutions) run as
+Eigen tasks after their thunk has returned, so a convolution's row holds only its launch.
+The last line says how much of the worker threads' time (their count x the wall time) the
+traced thunks leave over: the convolutions' work and the threads' idle time together.
+`experiments.benchmark_reference --layers` times each convolution alone.
 """
 
 import collections
@@ -70,16 +77,22 @@ def instruction_layers(hlo_text: str) -> tuple[dict[str, tuple[str, str] | None]
 
 def thunk_seconds(trace_dir: str, layers: dict) -> dict[str, float]:
     """Summed thunk durations of a trace, by HLO instruction (containers left out)."""
+    return trace_seconds(trace_dir, layers)[0]
+
+
+def trace_seconds(trace_dir: str, layers: dict) -> tuple[dict[str, float], int]:
+    """`thunk_seconds`, and how many of XLA's Eigen worker threads ran them."""
     path = sorted(glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True))[-1]
-    totals = collections.defaultdict(float)
+    totals, workers = collections.defaultdict(float), 0
     for plane in jax.profiler.ProfileData.from_file(path).planes:
         for line in plane.lines:
             if line.name == "python":
                 continue
+            workers += line.name.startswith("tf_XLAEigen")
             for event in line.events:
                 if layers.get(event.name) is not None:
                     totals[event.name] += event.duration_ns * 1e-9
-    return totals
+    return totals, workers
 
 
 def main(argv):
@@ -93,7 +106,8 @@ def main(argv):
     with tempfile.TemporaryDirectory() as trace_dir:
         with jax.profiler.trace(trace_dir):
             wall = sum(step.time_steps(_STEPS.value)) / _STEPS.value
-        by_instruction = {name: seconds / _STEPS.value for name, seconds in thunk_seconds(trace_dir, layers).items()}
+        traced, workers = trace_seconds(trace_dir, layers)
+        by_instruction = {name: seconds / _STEPS.value for name, seconds in traced.items()}
     totals = collections.defaultdict(float)
     for name, seconds in by_instruction.items():
         totals[layers[name]] += seconds
@@ -113,6 +127,13 @@ def main(argv):
     for network in ("Encoder", "Decoder", "dynamics", "rest"):
         part = sum(s for (layer, _), s in totals.items() if layer.split("/")[0] == network)
         print(f"{network}: {part:.3f} thread-s ({part / total:.1%})")
+    convolutions = sum(op_name.startswith("convolution ") for op_name in op_names.values())
+    print(
+        f"untraced: {workers} worker threads x {wall:.3f} s wall = {workers * wall:.3f} thread-s, of which the "
+        f"thunks above {total:.3f}; the other {workers * wall - total:.3f} thread-s hold the work of the "
+        f"{convolutions} convolution instructions (XLA's CPU convolutions run as Eigen tasks after their thunk "
+        "returns, so their rows show only the launch) and the threads' idle time"
+    )
     costliest = sorted(by_instruction.items(), key=lambda item: -item[1])[: _INSTRUCTIONS.value]
     for name, seconds in costliest:
         print(f"{seconds:8.3f} s {name:28s} {op_names[name][-110:]}")
