@@ -131,6 +131,17 @@ def worker(variant: dict, batch: int, frames: int) -> None:
         print(json.dumps({"seconds": seconds, **usage}), flush=True)
 
 
+def _reply(process: subprocess.Popen, variant: dict) -> dict:
+    """A child's next JSON line; names the variant when the child has exited (its error is above)."""
+    line = process.stdout.readline()
+    if not line:
+        raise SystemExit(
+            f"--variant {variant['label']!r}: its child process exited (code {process.wait()}); its error is "
+            "above (an XLA flag this jax does not know, or a value it does not take, ends it at start-up)"
+        )
+    return json.loads(line)
+
+
 def main(argv):
     del argv
     batch, frames = parse_shape(_SHAPE.value)
@@ -159,7 +170,7 @@ def main(argv):
         process = subprocess.Popen(
             argv, env=env, cwd=cwd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
         )  # fmt: skip
-        info = json.loads(process.stdout.readline())  # one compile at a time: no contention between them
+        info = _reply(process, variant)  # one compile at a time: no contention between them
         children.append((variant, process, info))
         print(f"{variant['label']}: XLA_FLAGS={info['xla_flags']!r}; {info['spec']}", flush=True)
     replies = [[] for _ in children]
@@ -170,7 +181,7 @@ def main(argv):
             _, process, _ = children[i]
             process.stdin.write(f"{_STEPS.value}\n")
             process.stdin.flush()
-            replies[i].append(json.loads(process.stdout.readline()))
+            replies[i].append(_reply(process, children[i][0]))
     for _, process, _ in children:
         process.stdin.close()
         process.wait()

@@ -44,3 +44,17 @@ def test_parse_shape_names_the_flag():
     assert benchmark_variants.parse_shape("32x10") == (32, 10)
     with pytest.raises(app.UsageError, match="--shape"):
         benchmark_variants.parse_shape("32x2")
+
+
+def test_a_child_that_exits_is_named_by_its_variant():
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-c", "import sys; sys.exit(3)"], stdout=subprocess.PIPE, text=True)
+    with pytest.raises(SystemExit, match=r"--variant 'bad flag': its child process exited \(code 3\)"):
+        benchmark_variants._reply(child, {"label": "bad flag"})
+    talking = subprocess.Popen(
+        [sys.executable, "-c", "print('{\"seconds\": [1.5]}')"], stdout=subprocess.PIPE, text=True
+    )
+    assert benchmark_variants._reply(talking, {"label": "fine"}) == {"seconds": [1.5]}
+    talking.wait()
