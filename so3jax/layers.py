@@ -10,12 +10,15 @@ computed:
   `_PATCH_CHANNELS` output channels, one matrix product `x K[i, j]` for all nine kernel
   positions followed by nine shifted sums), with a `jax.custom_vjp` backward. JAX's own
   conv transpose rules hand XLA's CPU backend convolutions (kernel gradients, padded
-  input gradients) that it runs far below its matmul rate; here the
-  kernel gradient is nine matrix products, one per kernel position,
-  `dK[i, j] = X_pad[:, i:i+Ho, j:j+Wo, :]^T dY`, or, where one side has at most
-  `_PATCH_CHANNELS` channels, a single product against that side's 3x3 patches; the input
-  gradient is an ordinary convolution of `dY` with the spatially flipped, in/out-swapped
-  kernel.
+  input gradients) in dimension orders it runs far below its convolution rate; here the
+  kernel gradient of a 3x3 kernel with more than `_PATCH_CHANNELS` output channels is one
+  convolution of the padded `X` with `dY` in the canonical order (input channels as the
+  batch, images as the contracted features), with fewer output channels a single product
+  against the 3x3 patches of `dY`, and for the 2x2 phase kernels of `upsample_conv2d` one
+  matrix product per kernel position, `dK[i, j] = X_pad[:, i:i+Ho, j:j+Wo, :]^T dY` (or
+  one against the patches of `X` where it has at most `_PATCH_CHANNELS` channels); the
+  input gradient is an ordinary convolution of `dY` with the spatially flipped,
+  in/out-swapped kernel.
 - `"mask_vjp"` (max-pool): a reshape-max forward and a backward that routes each output's
   cotangent to the *first* maximum of its 2x2 window (row-major), which is exactly the
   convention of XLA's `select_and_scatter` used by `flax.linen.max_pool`.
@@ -114,10 +117,18 @@ def _conv_matmul_vjp_fwd(x, kernel, pad):
 def _kernel_grad(x_padded: Images, dy: Images) -> Kernel3x3:
     # dK[i, j, c, o] = sum_{n, h, w} x_pad[n, h + i, w + j, c] dy[n, h, w, o], contracting
     # every pixel, for a k x k kernel (3 x 3, or the 2 x 2 phases of `upsample_conv2d`).
-    # XLA's CPU dots contract long, skinny operands slowly, so the layout is chosen by the
-    # channel counts (same sum, another order of float additions):
+    # The layout is chosen by the kernel's size and the channel counts, by measurement
+    # (same sum, another order of float additions; BUILD_NOTES.md, "Fast CPU layers"):
     out_h, out_w, cin, cout = dy.shape[1], dy.shape[2], x_padded.shape[3], dy.shape[3]
     k = x_padded.shape[1] - out_h + 1
+    if k == 3 and cout > _PATCH_CHANNELS:
+        # a 3 x 3 kernel with more output channels: the sum as one convolution, written
+        # canonical (NHWC, HWIO) so that XLA's CPU backend runs it in its convolution
+        # kernel: the input channels as the batch, the images as the contracted features,
+        # the 3 x 3 taps as the output's pixels (`jax.linear_transpose` of the VALID
+        # convolution, whose dimension order XLA then picks, made the train step 10x slower).
+        grad = _xla_conv(x_padded.transpose(3, 1, 2, 0), dy.transpose(1, 2, 0, 3), 0)
+        return grad.transpose(1, 2, 0, 3)
     if cin <= _PATCH_CHANNELS:
         # few input channels: one product against the (pixels, k^2 C_in) patches of x.
         patches = jnp.stack(
