@@ -9,7 +9,8 @@ CPU-backend flag and an experimental one, so ``SO3JAX_NO_YNN=1`` leaves it out.
 `restart_with_huge_pages` is the other process setting: glibc's malloc on transparent
 huge pages (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``). Without it the kernel faults the
 memory of the step's buffers in 4 KiB at a time on every step: 32,000 minor faults a step
-at batch 32 x 10, 237,000 at 256 x 10 (why the pages are new each step is not settled:
+at batch 32 x 10, 237,000 at 256 x 10 (the pages are new each step because XLA maps each
+execution's temporary buffer afresh, 131 MB at 32 x 10, and unmaps it after:
 BUILD_NOTES.md, "Speed"). With the tunable, 400 and 800; the paper-architecture step
 1.11-1.18x faster, the pose-first amortisation 1.3-1.6x. glibc reads its tunables once, when the
 process starts, so the entry points restart themselves with it (``SO3JAX_NO_HUGE_PAGES=1``
