@@ -13,12 +13,13 @@ computed:
   input gradients) in dimension orders it runs far below its convolution rate; here the
   kernel gradient of a 3x3 kernel with more than `_PATCH_CHANNELS` output channels is one
   convolution of the padded `X` with `dY` in the canonical order (input channels as the
-  batch, images as the contracted features), with fewer output channels a single product
-  against the 3x3 patches of `dY`, and for the 2x2 phase kernels of `upsample_conv2d` one
-  matrix product per kernel position, `dK[i, j] = X_pad[:, i:i+Ho, j:j+Wo, :]^T dY` (or
-  one against the patches of `X` where it has at most `_PATCH_CHANNELS` channels); the
-  input gradient is an ordinary convolution of `dY` with the spatially flipped,
-  in/out-swapped kernel.
+  batch, images as the contracted features), for the 2x2 phase kernels of
+  `upsample_conv2d` one matrix product per kernel position,
+  `dK[i, j] = X_pad[:, i:i+Ho, j:j+Wo, :]^T dY` (or one product against the patches of `X`
+  where it has at most `_PATCH_CHANNELS` channels), and the input gradient an ordinary
+  convolution of `dY` with the spatially flipped, in/out-swapped kernel. With at most
+  `_PATCH_CHANNELS` output channels (and more input channels) both gradients are products
+  with the 3x3 patches of `dY`.
 - `"mask_vjp"` (max-pool): a reshape-max forward and a backward that routes each output's
   cotangent to the *first* maximum of its 2x2 window (row-major), which is exactly the
   convention of XLA's `select_and_scatter` used by `flax.linen.max_pool`.
@@ -69,8 +70,9 @@ def _pad_spatial(x: Images, pad: int) -> Images:
 
 
 # At most this many channels on one side of a convolution, its kernel gradient is one
-# matrix product against that side's patches, and with at most this many output channels
-# its forward is one product followed by shifted sums (BUILD_NOTES.md, "Fast CPU layers").
+# matrix product against that side's patches (with few output channels its input gradient
+# too), and with at most this many output channels its forward is one product followed by
+# shifted sums (BUILD_NOTES.md, "Fast CPU layers").
 _PATCH_CHANNELS = 4
 
 
@@ -136,21 +138,6 @@ def _kernel_grad(x_padded: Images, dy: Images) -> Kernel3x3:
             axis=-3,
         )
         return (patches.reshape(-1, k * k * cin).T @ dy.reshape(-1, cout)).reshape(k, k, cin, cout)
-    if cout <= _PATCH_CHANNELS:
-        # few output channels: the same sum over padded pixels h' = h + i, as one product
-        # of x_pad against the (padded pixels, k^2 C_out) patches of dy, zero outside dy.
-        pad_h, pad_w = x_padded.shape[1], x_padded.shape[2]
-        e = k - 1
-        dy_padded = _pad_spatial(dy, e)
-        patches = jnp.stack(
-            [
-                jnp.stack([dy_padded[:, e - i : e - i + pad_h, e - j : e - j + pad_w, :] for j in range(k)], axis=-2)
-                for i in range(k)
-            ],
-            axis=-3,
-        )
-        product = x_padded.reshape(-1, cin).T @ patches.reshape(-1, k * k * cout)
-        return product.reshape(cin, k, k, cout).transpose(1, 2, 0, 3)
     # otherwise k^2 products, one per kernel position.
     dy_rows = dy.reshape(-1, cout)
     return jnp.stack(
@@ -161,9 +148,37 @@ def _kernel_grad(x_padded: Images, dy: Images) -> Kernel3x3:
     )
 
 
+def _dy_patches_gradients(x_padded: Images, dy: Images, kernel: Kernel3x3) -> tuple[Images, Kernel3x3]:
+    # Few output channels: both gradients from one (padded pixels, k^2 C_out) matrix of the
+    # patches of dy, zero outside dy, P[n, u, v, (i, j, o)] = dy[n, u - i, v - j, o] at every
+    # pixel (u, v) of the padded x. The kernel gradient is the sum over padded pixels
+    # h' = h + i, x_pad^T P; the input gradient, the transposed convolution
+    # dx_pad[u, v, c] = sum_{i, j, o} P[u, v, (i, j, o)] K[i, j, c, o], is P K (a product
+    # whose k^2 C_out inputs suit the matmul kernels, where XLA's convolution of a
+    # C_out-channel dy is slow).
+    n, pad_h, pad_w, cin = x_padded.shape
+    k, cout = kernel.shape[0], kernel.shape[3]
+    e = k - 1
+    dy_padded = _pad_spatial(dy, e)
+    patches = jnp.stack(
+        [
+            jnp.stack([dy_padded[:, e - i : e - i + pad_h, e - j : e - j + pad_w, :] for j in range(k)], axis=-2)
+            for i in range(k)
+        ],
+        axis=-3,
+    ).reshape(-1, k * k * cout)
+    grad_kernel = (x_padded.reshape(-1, cin).T @ patches).reshape(cin, k, k, cout).transpose(1, 2, 0, 3)
+    grad_padded = (patches @ kernel.transpose(0, 1, 3, 2).reshape(k * k * cout, cin)).reshape(n, pad_h, pad_w, cin)
+    return grad_padded, grad_kernel
+
+
 def _conv_matmul_vjp_bwd(pad, residuals, dy):
     x, kernel = residuals
-    return _input_grad(dy, kernel, pad), _kernel_grad(_pad_spatial(x, pad), dy)
+    x_padded = _pad_spatial(x, pad)
+    if kernel.shape[3] <= _PATCH_CHANNELS < kernel.shape[2]:
+        grad_padded, grad_kernel = _dy_patches_gradients(x_padded, dy, kernel)
+        return grad_padded[:, pad : pad + x.shape[1], pad : pad + x.shape[2]], grad_kernel
+    return _input_grad(dy, kernel, pad), _kernel_grad(x_padded, dy)
 
 
 _conv_matmul_vjp.defvjp(_conv_matmul_vjp_fwd, _conv_matmul_vjp_bwd)

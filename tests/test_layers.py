@@ -19,9 +19,11 @@ CONV_IMPLS = ["xla", "matmul_vjp"]
 PADDINGS = ["VALID", "SAME", "FULL"]
 # (batch, height, width, in_channels, out_channels): batch 1 with one channel; odd sizes.
 # Few shapes on purpose: every new shape costs ~50 ms of XLA compilation per eager op.
-# The kernel gradient has four layouts (layers._kernel_grad): a 3x3 kernel with more than
-# four output channels (one convolution), few input channels, few output channels; each is
-# here (the fourth, neither side few with a 2x2 kernel, is in UPSAMPLE_SHAPES).
+# The backward has four layouts by kernel size and channel counts (layers._kernel_grad,
+# layers._dy_patches_gradients): a 3x3 kernel with more than four output channels (one
+# convolution), few input channels, few output channels (both gradients from the patches
+# of dy); each is here (the fourth, neither side few with a 2x2 kernel, is in
+# UPSAMPLE_SHAPES).
 SHAPES = [(1, 5, 5, 1, 1), (2, 13, 27, 3, 4), (2, 7, 6, 6, 2), (1, 6, 5, 6, 5)]
 
 
