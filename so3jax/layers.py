@@ -13,7 +13,8 @@ computed:
   input gradients) in dimension orders it runs far below its convolution rate; here the
   kernel gradient of a 3x3 kernel with more than `_PATCH_CHANNELS` output channels is one
   convolution of the padded `X` with `dY` in the canonical order (input channels as the
-  batch, images as the contracted features), for the 2x2 phase kernels of
+  batch, images as the contracted features; the bias gradient from the same convolution,
+  one more batch entry of ones), for the 2x2 phase kernels of
   `upsample_conv2d` one matrix product per kernel position,
   `dK[i, j] = X_pad[:, i:i+Ho, j:j+Wo, :]^T dY` (or one product against the patches of `X`
   where it has at most `_PATCH_CHANNELS` channels), and the input gradient an ordinary
@@ -116,6 +117,17 @@ def _conv_matmul_vjp_fwd(x, kernel, pad):
     return _forward_conv(x, kernel, pad), (x, kernel)
 
 
+def _canonical_kernel_grad(x_padded: Images, dy: Images, *, with_bias: bool):
+    # `_kernel_grad`'s one convolution; with_bias also returns the bias gradient sum(dy),
+    # from one more "batch" entry of ones in the same convolution (every tap's window of it
+    # covers all of dy), in place of a reduction of its own.
+    lhs = x_padded.transpose(3, 1, 2, 0)
+    if with_bias:
+        lhs = jnp.concatenate([lhs, jnp.ones((1, *lhs.shape[1:]), lhs.dtype)])
+    grad = _xla_conv(lhs, dy.transpose(1, 2, 0, 3), 0).transpose(1, 2, 0, 3)
+    return (grad[:, :, :-1], grad[0, 0, -1]) if with_bias else grad
+
+
 def _kernel_grad(x_padded: Images, dy: Images) -> Kernel3x3:
     # dK[i, j, c, o] = sum_{n, h, w} x_pad[n, h + i, w + j, c] dy[n, h, w, o], contracting
     # every pixel, for a k x k kernel (3 x 3, or the 2 x 2 phases of `upsample_conv2d`).
@@ -129,8 +141,7 @@ def _kernel_grad(x_padded: Images, dy: Images) -> Kernel3x3:
         # kernel: the input channels as the batch, the images as the contracted features,
         # the 3 x 3 taps as the output's pixels (`jax.linear_transpose` of the VALID
         # convolution, whose dimension order XLA then picks, made the train step 10x slower).
-        grad = _xla_conv(x_padded.transpose(3, 1, 2, 0), dy.transpose(1, 2, 0, 3), 0)
-        return grad.transpose(1, 2, 0, 3)
+        return _canonical_kernel_grad(x_padded, dy, with_bias=False)
     if cin <= _PATCH_CHANNELS:
         # few input channels: one product against the (pixels, k^2 C_in) patches of x.
         patches = jnp.stack(
@@ -184,6 +195,26 @@ def _conv_matmul_vjp_bwd(pad, residuals, dy):
 _conv_matmul_vjp.defvjp(_conv_matmul_vjp_fwd, _conv_matmul_vjp_bwd)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _conv_bias_matmul_vjp(x: Images, kernel: Kernel3x3, bias: Bias, pad: int) -> Images:
+    # `_conv_matmul_vjp` plus a bias, for 3x3 kernels with more than _PATCH_CHANNELS outputs:
+    # the kernel and bias gradients as one convolution (`_canonical_kernel_grad`).
+    return _xla_conv(x, kernel, pad) + bias
+
+
+def _conv_bias_matmul_vjp_fwd(x, kernel, bias, pad):
+    return _xla_conv(x, kernel, pad) + bias, (x, kernel)
+
+
+def _conv_bias_matmul_vjp_bwd(pad, residuals, dy):
+    x, kernel = residuals
+    grad_kernel, grad_bias = _canonical_kernel_grad(_pad_spatial(x, pad), dy, with_bias=True)
+    return _input_grad(dy, kernel, pad), grad_kernel, grad_bias
+
+
+_conv_bias_matmul_vjp.defvjp(_conv_bias_matmul_vjp_fwd, _conv_bias_matmul_vjp_bwd)
+
+
 _CONV_IMPLS: dict[str, Callable[[Images, Kernel3x3, int], Images]] = {
     "xla": _xla_conv,
     "matmul_vjp": _conv_matmul_vjp,
@@ -219,6 +250,8 @@ def conv2d(
         The convolved images, `(N, H', W', C_out)`.
     """
     _check_conv_arguments("conv2d", kernel, padding, impl)
+    if impl == "matmul_vjp" and bias is not None and kernel.shape[3] > _PATCH_CHANNELS:
+        return _conv_bias_matmul_vjp(x, kernel, bias, _PAD[padding])
     y = _CONV_IMPLS[impl](x, kernel, _PAD[padding])
     return y if bias is None else y + bias
 
