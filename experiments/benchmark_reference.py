@@ -359,6 +359,8 @@ def main(argv):
             shapes.append(pose_shape)  # the paper's step the pose-first steps are compared with
     spec = training_spec()
     counts = [parse_count(text) for text in _LAYER_IMAGES.value] if _LAYERS.value else []
+    if not shapes and not counts:
+        raise app.UsageError("--shapes is empty and neither --pose_first nor --layers is set: nothing to time")
     load_before = os.getloadavg()
     worker = TorchWorker(_TORCH_PYTHON.value, _REFERENCE.value, _CORES)
     try:
