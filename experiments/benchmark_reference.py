@@ -299,6 +299,12 @@ def time_layers(worker: TorchWorker, impl: str, counts: list[int], rounds: int, 
     return seconds
 
 
+def _print_layer_row(label: str, row: list[float]) -> None:
+    # row: so3jax forward, paper forward, so3jax backward, paper backward (ms).
+    cells = " ".join(f"{value:10.2f}" for value in row)
+    print(f"{label:28s} {cells} {(row[1] + row[3]) / (row[0] + row[2]):6.2f}")
+
+
 def layer_report(counts: list[int], seconds: dict) -> None:
     """Prints each layer's median forward and backward on both sides, and per network."""
     median_ms = lambda values: 1e3 * statistics.median(values)  # noqa: E731
@@ -313,14 +319,9 @@ def layer_report(counts: list[int], seconds: dict) -> None:
             row = [median_ms(parts[side][part]) for part in ("forward", "backward") for side in ("so3jax", "paper")]
             network = layer.name.split("/")[0]
             totals[network] = [a + b for a, b in zip(totals.get(network, [0.0] * 4), row, strict=True)]
-            label = layer.name + ("" if layer.input_grad else " *")
-            print(
-                f"{label:28s} {row[0]:10.2f} {row[1]:10.2f} {row[2]:10.2f} {row[3]:10.2f} {(row[1] + row[3]) / (row[0] + row[2]):6.2f}"
-            )
+            _print_layer_row(layer.name + ("" if layer.input_grad else " *"), row)
         for network, row in totals.items():
-            print(
-                f"{network + ', sum':28s} {row[0]:10.2f} {row[1]:10.2f} {row[2]:10.2f} {row[3]:10.2f} {(row[1] + row[3]) / (row[0] + row[2]):6.2f}"
-            )
+            _print_layer_row(f"{network}, sum", row)
     print(
         "ratio: the paper's forward + backward over so3jax's (> 1: so3jax is faster). *: no input gradient "
         "(the images are not differentiated). so3jax's upsampling layers take the low-resolution input "

@@ -75,13 +75,9 @@ def instruction_layers(hlo_text: str) -> tuple[dict[str, tuple[str, str] | None]
     return layers, op_names
 
 
-def thunk_seconds(trace_dir: str, layers: dict) -> dict[str, float]:
-    """Summed thunk durations of a trace, by HLO instruction (containers left out)."""
-    return trace_seconds(trace_dir, layers)[0]
-
-
 def trace_seconds(trace_dir: str, layers: dict) -> tuple[dict[str, float], int]:
-    """`thunk_seconds`, and how many of XLA's Eigen worker threads ran them."""
+    """Summed thunk durations of a trace, by HLO instruction (containers left out), and how
+    many of XLA's Eigen worker threads ran them."""
     path = sorted(glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True))[-1]
     totals, workers = collections.defaultdict(float), 0
     for plane in jax.profiler.ProfileData.from_file(path).planes:
